@@ -180,8 +180,17 @@ _REGULARISATION_PARAMS: tuple[_Param, ...] = (
         "r_force",
         "-",
         "nonnegative",
-        "weight on longitudinal-force change, eq. (24), forces in N",
+        "weight on longitudinal-force change, eq. (24), forces in units of force_unit",
         0.5e-8,
+    ),
+    _P(
+        "force_unit",
+        "force_unit_n",
+        "N",
+        "positive",
+        "unit of the forces that r_force weights (1 N: the paper's 0.5e-8; 1e4 N: TUM's code)",
+        1.0,
+        default=1.0,
     ),
 )
 
@@ -329,12 +338,15 @@ class Environment:
 class Regularisation:
     """Weights of the regularisation terms of eq. (24) (dimensionless).
 
-    ``r_force`` weights force changes with forces in N (the paper's 0.5 for scaled
-    forces is 0.5e-8 here).
+    ``r_force`` weights changes of F* = F_drive + F_brake measured in units of
+    ``force_unit_n`` newtons: the paper's Section 5.4 gives 0.5e-8 on forces in N
+    (Table A1's 0.5 is the same weight on forces in 10 kN, which is also the unit of
+    TUM's open-source code and of its ``penalty_F``).
     """
 
     r_delta: float
     r_force: float
+    force_unit_n: float = 1.0
 
     def __post_init__(self) -> None:
         _validate_dataclass(self, _REGULARISATION_PARAMS)
@@ -772,7 +784,7 @@ def _tum_racecar() -> Vehicle:
         tyre_front=tyre,
         tyre_rear=tyre,
         environment=Environment(rho_air_kgpm3=1.2041, g_mps2=9.81),
-        regularisation=Regularisation(r_delta=10.0, r_force=0.01),
+        regularisation=Regularisation(r_delta=10.0, r_force=0.01, force_unit_n=1.0e4),
         discretisation=Discretisation(ds_m=3.0, smoothing=10.0),
     )
 

@@ -118,7 +118,15 @@ def test_toml_round_trip(name, tmp_path):
 @pytest.mark.parametrize("name", PRESETS)
 def test_shared_file_equals_preset(name, shared_data):
     path = shared_data / "vehicle_reference" / SHARED_FILES[name]
-    assert vehicle_from_toml(path) == load_vehicle(name)
+    from_file = vehicle_from_toml(path)
+    preset = load_vehicle(name)
+    if name == "tum_racecar":
+        # the shared file's r_force is "that code's penalty_F, on its scaled forces"
+        # (F / 10 kN); the file cannot say so in a key, the preset does
+        assert from_file.regularisation.force_unit_n == 1.0
+        assert preset.regularisation.force_unit_n == 1.0e4
+        from_file = from_file.replace(regularisation=preset.regularisation)
+    assert from_file == preset
 
 
 def test_frozen():
