@@ -16,10 +16,13 @@ Three layers:
 Outside the map
 ---------------
 A query point takes the mu of the nearest map cell if that cell's centre is within
-``reach_m`` of it.  The default reach is one grid diagonal (``sqrt(dx**2 + dy**2)``, 0.71 m
-on TUM's 0.5 m grids): a ring of one cell around the map still gets the nearest cell,
-which covers points up to about one cell beyond the map's edge (TUM's maps cover the
-track plus about half a metre).  For scattered points the default reach is 1.5 times
+``reach_m`` of it (on a grid map measured, at the grid's resolution, from the grid node
+nearest the query).  The default reach is one grid diagonal (``sqrt(dx**2 + dy**2)``,
+0.71 m on TUM's 0.5 m grids): a ring of one cell around the map still gets the nearest
+cell, which covers points up to about one cell beyond the map's edge.  TUM's maps
+cover the track and little more: on Berlin, the handling track and the rounded
+rectangle every point of the drivable width, and up to 0.5 m beyond either boundary,
+is covered; 1 m beyond is not.  For scattered points the default reach is 1.5 times
 the largest nearest-neighbour spacing of the map points.  Points beyond the reach are
 *outside*: by default :meth:`FrictionMap.mu` raises :class:`~seqlap.errors.InputError`
 saying how many points are outside and where the first one is; give ``outside_mu`` to
@@ -327,8 +330,8 @@ def _make_lookup(
         ix = np.rint((x_m - x_m.min()) / dx).astype(np.intp) + pad
         iy = np.rint((y_m - y_m.min()) / dy).astype(np.intp) + pad
         shape = (int(ix.max()) + 1 + pad, int(iy.max()) + 1 + pad)
-        if shape[0] * shape[1] <= _MAX_GRID_CELLS:
-            return _grid_lookup(x_m, y_m, mu, ix, iy, pad, shape, (dx, dy), reach, source)
+        if shape[0] * shape[1] <= _MAX_GRID_CELLS and _mostly_adjacent(ix, iy, shape):
+            return _grid_lookup(x_m, y_m, mu, ix, iy, shape, pad, (dx, dy), reach)
     tree = cKDTree(np.column_stack([x_m, y_m]))
     if reach_m is not None:
         reach = float(reach_m)
@@ -340,18 +343,27 @@ def _make_lookup(
     return _TreeLookup(tree, mu, reach)
 
 
+def _mostly_adjacent(ix: np.ndarray, iy: np.ndarray, shape: tuple[int, int]) -> bool:
+    """True if most points have a neighbour on the grid: a gridded map, not a scatter of
+    points that merely have rounded coordinates (indices are padded, so +-1 stays inside)."""
+    filled = np.zeros(shape, dtype=bool)
+    filled[ix, iy] = True
+    neighbour = filled[ix - 1, iy] | filled[ix + 1, iy] | filled[ix, iy - 1] | filled[ix, iy + 1]
+    return bool(np.mean(neighbour) >= 0.5)
+
+
 def _grid_lookup(
     x_m: np.ndarray,
     y_m: np.ndarray,
     mu: np.ndarray,
     ix: np.ndarray,
     iy: np.ndarray,
-    pad: int,
     shape: tuple[int, int],
+    pad: int,
     step: tuple[float, float],
     reach: float,
-    source: str,
 ) -> _GridLookup:
+    """Build the padded lookup table from the points' (padded) grid indices."""
     table = np.full(shape, np.nan)
     table[ix, iy] = mu
     empty = np.isnan(table)

@@ -189,6 +189,14 @@ def test_plain_csv_gridded_and_scattered(tmp_path):
         fmap.mu(100.0, 100.0)
 
 
+def test_scattered_points_with_round_coordinates_are_not_a_grid():
+    # the coordinates lie on a 4 m lattice, but no point has a lattice neighbour
+    fmap = FrictionMap.from_points([0.0, 8.0, 0.0, 4.0], [0.0, 0.0, 8.0, 4.0], [0.1, 0.2, 0.3, 0.4])
+    np.testing.assert_allclose(
+        fmap.mu([2.0, 6.5, 1.0, 4.5], [1.0, 0.5, 6.5, 3.0]), [0.1, 0.2, 0.3, 0.4]
+    )
+
+
 def test_plain_csv_errors(tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("# x_m,y_m,mu\n0,0,1\n1,0\n")
