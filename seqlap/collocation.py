@@ -1,0 +1,492 @@
+"""Gauss-Legendre collocation (d = 3) of the minimum-lap-time problem: NLP(w; p).
+
+This is the one place that builds the NLP.  Solvers (IPOPT in :mod:`reference`, the
+SQP in :mod:`seqlap.sqp`) only consume it.
+
+Layout.  The lap is cut into N intervals [s_k, s_k+1] of length ds (the track grid).
+Per interval k the decision variables form one block ``y_k`` (scaled, order one)::
+
+    y_k = [X_k (nx) | U_k (nu) | Xc_k,1 .. Xc_k,d (d*nx)]      w = [y_0, ..., y_N-1]
+
+X_k is the state at s_k, U_k the control held constant on the interval, Xc_k,j the
+states at the Gauss-Legendre points s_k + tau_j*ds.  The lap is closed by wrapping
+indices: X_N = X_0 and U_N = U_0 (periodic lap, periodic regularisation (23)).
+
+Per interval the constraint rows are, in this order (all scaled to order one)::
+
+    coll_k (d*nx)  collocation equations (20c)                       = 0
+    cont_k (nx)    continuity P_k(s_k+1) - X_k+1 (20d)                = 0
+    path_k (n_h)   Kamm circles, power, drive/brake, load transfer   in [lower, upper]
+    rate_k (n_r)   actuator rate limits (14), multiplied through by SF_k*ds
+
+Every row of interval k is a function of y_k and, linearly, of X_k+1 and U_k+1: the
+stage function :attr:`CollocationNLP.stage` maps (y_k, X_k+1, U_k+1, p_k) to the
+interval's time dt_k and rows g_k.  The objective is sum_k dt_k + 0.5 w'Qw with the
+constant positive semidefinite regularisation Q of eq. (24).
+
+Parameters.  p_k = [kappa at s_k and at the d collocation points | mu_ref (4) |
+friction-fit coefficients (4*n_coeffs) | basis centres (n_coeffs) | sigma].  Friction
+enters only through p: a new friction map changes parameter values, never the NLP's
+structure or sparsity.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sp
+
+from seqlap.errors import InputError
+from seqlap.model import STATES, VehicleModel
+
+#: Degree of the collocation polynomial (Gauss-Legendre points).
+DEGREE = 3
+#: Fewest intervals accepted for a lap.
+MIN_INTERVALS = 20
+
+
+def legendre_coefficients(d: int = DEGREE) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Collocation coefficients on the unit interval.
+
+    Returns:
+        tau: (d+1,) points 0, tau_1..tau_d (Gauss-Legendre roots on [0, 1]).
+        C: (d+1, d+1) C[r, j] = derivative of Lagrange polynomial r at tau_j.
+        D: (d+1,) value of each Lagrange polynomial at 1 (continuity).
+        B: (d+1,) integral of each Lagrange polynomial over [0, 1] (quadrature).
+    """
+    tau = np.append(0.0, ca.collocation_points(d, "legendre"))
+    C = np.zeros((d + 1, d + 1))
+    D = np.zeros(d + 1)
+    B = np.zeros(d + 1)
+    for r in range(d + 1):
+        poly = np.poly1d([1.0])
+        for j in range(d + 1):
+            if j != r:
+                poly *= np.poly1d([1.0, -tau[j]]) / (tau[r] - tau[j])
+        D[r] = poly(1.0)
+        deriv = np.polyder(poly)
+        C[r, :] = deriv(tau)
+        B[r] = np.polyint(poly)(1.0)
+    return tau, C, D, B
+
+
+@dataclass(frozen=True)
+class FrictionLayout:
+    """Structure of the friction part of p_k (fixed when the NLP is built).
+
+    Attributes:
+        kind: ``gaussian`` or ``linear``.
+        n_coeffs: basis functions per wheel.
+    """
+
+    kind: str
+    n_coeffs: int
+
+
+@dataclass
+class CollocationNLP:
+    """The collocation NLP of one (track, vehicle, model, ds, friction basis).
+
+    Build with :func:`build_nlp`.  Arrays of physical quantities are in SI units;
+    everything the solvers see is scaled.
+
+    Attributes:
+        model: the vehicle model.
+        n_intervals: N.
+        ds_m: interval length [m].
+        s_m: (N,) grid positions s_k [m].
+        friction: the friction-basis layout.
+        nx, nu, n_blk: states, controls and variables per interval block.
+        n_g_stage: constraint rows per interval.
+        x_scale, u_scale: (nx,), (nu,) physical scale of each state / control.
+        lbw, ubw: (N*n_blk,) scaled variable bounds.
+        lbg, ubg: (N*n_g_stage,) constraint bounds.
+        Q: (N*n_blk, N*n_blk) sparse PSD regularisation (objective 0.5 w'Qw).
+        stage: CasADi Function (y, x_next, u_next, p) -> (dt, g) of one interval.
+        track_params: (N, n_p) the parameter columns fixed by the track (curvature);
+            the friction columns are filled by :meth:`parameters`.
+        row_names: (n_g_stage,) name of each row of an interval.
+    """
+
+    model: VehicleModel
+    n_intervals: int
+    ds_m: float
+    s_m: np.ndarray
+    friction: FrictionLayout
+    x_scale: np.ndarray
+    u_scale: np.ndarray
+    lbw: np.ndarray
+    ubw: np.ndarray
+    lbg: np.ndarray
+    ubg: np.ndarray
+    Q: sp.csc_matrix
+    stage: ca.Function
+    track_params: np.ndarray
+    row_names: tuple[str, ...]
+    n_lo_m: np.ndarray
+    n_hi_m: np.ndarray
+    _nlp_cache: dict = field(default_factory=dict, repr=False)
+
+    # ---- sizes -------------------------------------------------------------------
+    @property
+    def nx(self) -> int:
+        return self.model.nx
+
+    @property
+    def nu(self) -> int:
+        return self.model.nu
+
+    @property
+    def n_blk(self) -> int:
+        return self.nx + self.nu + DEGREE * self.nx
+
+    @property
+    def n_w(self) -> int:
+        return self.n_intervals * self.n_blk
+
+    @property
+    def n_g_stage(self) -> int:
+        return len(self.row_names)
+
+    @property
+    def n_g(self) -> int:
+        return self.n_intervals * self.n_g_stage
+
+    @property
+    def n_p(self) -> int:
+        return self.track_params.shape[1]
+
+    # ---- structure the SQP exploits --------------------------------------------
+    @property
+    def local_vars(self) -> np.ndarray:
+        """Indices within a block of the variables local to one interval: the
+        collocation states and, with load transfer, Gamma_y.  They appear in no other
+        interval's rows and in no regularisation term, and are unbounded."""
+        nx, nu = self.nx, self.nu
+        idx = list(range(nx + nu, self.n_blk))
+        if "gamma_y" in self.model.controls:
+            idx.insert(0, nx + self.model.controls.index("gamma_y"))
+        return np.array(idx, dtype=int)
+
+    @property
+    def local_rows(self) -> np.ndarray:
+        """Indices within an interval's rows of the equalities that determine the
+        local variables: the collocation equations and the load-transfer equality."""
+        idx = list(range(DEGREE * self.nx))
+        if "load_transfer" in self.row_names:
+            idx.append(self.row_names.index("load_transfer"))
+        return np.array(idx, dtype=int)
+
+    # ---- parameters ------------------------------------------------------------
+    def parameters(self, friction) -> np.ndarray:
+        """Stage parameters (N, n_p) for a per-wheel friction fit.
+
+        Args:
+            friction: a :class:`seqlap.friction.WheelFriction` fitted on this NLP's
+                track and lateral bounds, with the basis the NLP was built for.
+        """
+        coeffs = np.asarray(friction.coeffs, dtype=float)
+        n = self.n_intervals
+        nc = self.friction.n_coeffs
+        if coeffs.shape != (n, 4, nc) or friction.basis.kind != self.friction.kind:
+            raise InputError(
+                f"friction fit has coefficients of shape {coeffs.shape} ({friction.basis.kind}); "
+                f"this NLP was built for ({n}, 4, {nc}) ({self.friction.kind}): refit the map "
+                "on the planner's track with the planner's friction basis"
+            )
+        mu_ref = np.asarray(friction.mu_ref, dtype=float).reshape(n, 4)
+        centres = np.asarray(friction.centres_m, dtype=float).reshape(n, nc)
+        sigma = np.asarray(friction.sigma_m, dtype=float).reshape(n, 1)
+        p = self.track_params.copy()
+        nk = DEGREE + 1
+        p[:, nk : nk + 4] = mu_ref
+        p[:, nk + 4 : nk + 4 + 4 * nc] = coeffs.reshape(n, 4 * nc)
+        p[:, nk + 4 + 4 * nc : nk + 4 + 5 * nc] = centres
+        p[:, -1] = sigma[:, 0]
+        if not np.all(np.isfinite(p)):
+            raise InputError("friction fit contains NaN or inf: check the friction map covers the track")
+        return p
+
+    # ---- views -------------------------------------------------------------------
+    def blocks(self, w: np.ndarray) -> np.ndarray:
+        """(N, n_blk) view of a scaled variable vector (N*n_blk,)."""
+        return np.asarray(w, dtype=float).reshape(self.n_intervals, self.n_blk)
+
+    def unpack(self, w: np.ndarray) -> dict[str, np.ndarray]:
+        """Physical states and controls of a scaled variable vector.
+
+        Returns:
+            dict with ``x`` (N, nx) states at s_k, ``u`` (N, nu) controls on each
+            interval, ``xc`` (N, d, nx) states at the collocation points, and one
+            (N,) entry per state and control name.
+        """
+        b = self.blocks(w)
+        nx, nu = self.nx, self.nu
+        x = b[:, :nx] * self.x_scale
+        u = b[:, nx : nx + nu] * self.u_scale
+        xc = b[:, nx + nu :].reshape(self.n_intervals, DEGREE, nx) * self.x_scale
+        out: dict[str, np.ndarray] = {"x": x, "u": u, "xc": xc}
+        out.update({name: x[:, i] for i, name in enumerate(STATES)})
+        out.update({name: u[:, i] for i, name in enumerate(self.model.controls)})
+        return out
+
+    def pack(self, x: np.ndarray, u: np.ndarray, xc: np.ndarray | None = None) -> np.ndarray:
+        """Scaled variable vector from physical states (N, nx), controls (N, nu) and
+        collocation states (N, d, nx); without ``xc`` the collocation states are
+        interpolated linearly between X_k and X_k+1."""
+        n = self.n_intervals
+        x = np.asarray(x, dtype=float).reshape(n, self.nx)
+        u = np.asarray(u, dtype=float).reshape(n, self.nu)
+        if xc is None:
+            tau = legendre_coefficients()[0][1:]
+            x_next = np.roll(x, -1, axis=0)
+            xc = x[:, None, :] + tau[None, :, None] * (x_next - x)[:, None, :]
+        xs = x / self.x_scale
+        us = u / self.u_scale
+        xcs = np.asarray(xc, dtype=float).reshape(n, DEGREE, self.nx) / self.x_scale
+        return np.hstack([xs, us, xcs.reshape(n, -1)]).ravel()
+
+    # ---- evaluation ---------------------------------------------------------------
+    def symbolic(self) -> dict[str, ca.MX]:
+        """The whole NLP as CasADi MX expressions: ``x`` (w), ``p`` (p as (n_p*N,)
+        vector, stage-major), ``f`` (objective), ``g`` (rows, interval-major),
+        ``dt`` (N,) interval times.  Built once and cached."""
+        if "sym" in self._nlp_cache:
+            return self._nlp_cache["sym"]
+        n, nx, nu, nb = self.n_intervals, self.nx, self.nu, self.n_blk
+        w = ca.MX.sym("w", self.n_w)
+        p = ca.MX.sym("p", self.n_p * n)
+        W = ca.reshape(w, nb, n)
+        P = ca.reshape(p, self.n_p, n)
+        idx_next = list(range(1, n)) + [0]
+        W_next = W[:, idx_next]
+        dt, G = self.stage.map(n)(W, W_next[:nx, :], W_next[nx : nx + nu, :], P)
+        Q = ca.DM(self.Q)
+        f = ca.sum2(dt) + 0.5 * ca.dot(w, ca.mtimes(Q, w))
+        sym = {"x": w, "p": p, "f": f, "g": ca.vec(G), "dt": dt.T}
+        self._nlp_cache["sym"] = sym
+        return sym
+
+    def functions(self) -> dict[str, ca.Function]:
+        """Numerical functions of the whole NLP: ``f(w, p)``, ``g(w, p)``, ``dt(w, p)``."""
+        if "fun" not in self._nlp_cache:
+            s = self.symbolic()
+            self._nlp_cache["fun"] = {
+                "f": ca.Function("f", [s["x"], s["p"]], [s["f"]]),
+                "g": ca.Function("g", [s["x"], s["p"]], [s["g"]]),
+                "dt": ca.Function("dt", [s["x"], s["p"]], [s["dt"]]),
+            }
+        return self._nlp_cache["fun"]
+
+    def flat_parameters(self, params: np.ndarray) -> np.ndarray:
+        """(N, n_p) stage parameters as the flat vector the symbolic NLP takes."""
+        return np.asarray(params, dtype=float).reshape(self.n_intervals, self.n_p).ravel()
+
+    def lap_time(self, w: np.ndarray, params: np.ndarray) -> float:
+        """Lap time [s] of a scaled variable vector, without the regularisation."""
+        dt = self.functions()["dt"](w, self.flat_parameters(params))
+        return float(np.sum(np.asarray(dt)))
+
+    def violation(self, w: np.ndarray, params: np.ndarray) -> tuple[float, float]:
+        """Largest violation of the constraint rows and of the variable bounds."""
+        g = np.asarray(self.functions()["g"](w, self.flat_parameters(params))).ravel()
+        viol_g = np.maximum(np.maximum(self.lbg - g, g - self.ubg), 0.0)
+        viol_w = np.maximum(np.maximum(self.lbw - w, w - self.ubw), 0.0)
+        return float(np.max(viol_g, initial=0.0)), float(np.max(viol_w, initial=0.0))
+
+
+def _friction_expr(layout: FrictionLayout, n: ca.SX, coeffs: ca.SX, centres: ca.SX, sigma: ca.SX):
+    """mu per wheel (4,) at lateral offset n [m] from the fit coefficients (4*nc,)."""
+    nc = layout.n_coeffs
+    if layout.kind == "linear":
+        basis = ca.vertcat(1.0, n)
+    else:
+        basis = ca.exp(-((n - centres) ** 2) / (2.0 * sigma**2))
+    return ca.vertcat(*[ca.dot(coeffs[i * nc : (i + 1) * nc], basis) for i in range(4)])
+
+
+def build_nlp(track, model: VehicleModel, friction_kind: str = "gaussian", n_coeffs: int = 11) -> CollocationNLP:
+    """Transcribe the minimum-lap-time problem on ``track`` with ``model``.
+
+    Args:
+        track: a :class:`seqlap.track.Track` (its grid sets N and ds).
+        model: a :class:`seqlap.model.VehicleModel`.
+        friction_kind: ``gaussian`` or ``linear`` (structure of the friction fit).
+        n_coeffs: basis functions per wheel (2 for linear).
+
+    Raises:
+        InputError: too few intervals, or the track too narrow for the car.
+    """
+    n = int(track.n_points)
+    if n < MIN_INTERVALS:
+        raise InputError(
+            f"ds = {track.ds_m:.3g} m gives only {n} intervals on a {track.length_m:.0f} m lap; "
+            f"use a smaller --ds (at least {MIN_INTERVALS} intervals are needed)"
+        )
+    if friction_kind not in ("gaussian", "linear"):
+        raise InputError(f"unknown friction basis {friction_kind!r}: choose gaussian or linear")
+    if friction_kind == "linear":
+        n_coeffs = 2
+    layout = FrictionLayout(friction_kind, int(n_coeffs))
+    veh = model.vehicle
+    nx, nu, d = model.nx, model.nu, DEGREE
+    tau, C, D, B = legendre_coefficients(d)
+    ds = float(track.ds_m)
+
+    n_lo, n_hi = track.lateral_bounds(veh.half_width_m)
+    n_scale = max(1.0, float(np.max(np.abs(np.concatenate([n_lo, n_hi])))))
+    x_scale = model.x_scale.copy()
+    x_scale[0] = n_scale
+    u_scale = model.u_scale.copy()
+
+    # ---- stage function ------------------------------------------------------------
+    nb = nx + nu + d * nx
+    nc = layout.n_coeffs
+    n_p = (d + 1) + 4 + 4 * nc + nc + 1
+    y = ca.SX.sym("y", nb)
+    x_next = ca.SX.sym("x_next", nx)
+    u_next = ca.SX.sym("u_next", nu)
+    p = ca.SX.sym("p", n_p)
+    kappa = p[: d + 1]
+    mu_ref = p[d + 1 : d + 5]
+    coeffs = p[d + 5 : d + 5 + 4 * nc]
+    centres = p[d + 5 + 4 * nc : d + 5 + 5 * nc]
+    sigma = p[-1]
+    xs = y[:nx]
+    us = y[nx : nx + nu]
+    xcs = [y[nx + nu + j * nx : nx + nu + (j + 1) * nx] for j in range(d)]
+    u_phys = us * u_scale
+    pts = [xs, *xcs]  # scaled states at tau_0..tau_d
+    coll = []
+    dt = 0.0
+    x_end = D[0] * xs
+    for j in range(1, d + 1):
+        slope = sum(C[r, j] * pts[r] for r in range(d + 1))
+        dxds, sf = model.dynamics(pts[j] * x_scale, u_phys, kappa[j], mu_ref)
+        coll.append(slope - ds * dxds / x_scale)
+        dt = dt + ds * B[j] * sf
+        x_end = x_end + D[j] * pts[j]
+    x0_phys = xs * x_scale
+    mu_wheel = _friction_expr(layout, x0_phys[0], coeffs, centres, sigma)
+    h_path = model.path(x0_phys, u_phys, mu_wheel, mu_ref)
+    _, sf0 = model.dynamics(x0_phys, u_phys, kappa[0], mu_ref)
+    rate_rows, rate_names, rate_lo, rate_hi = [], [], [], []
+    for i, name in enumerate(model.controls):
+        du = u_next[i] - us[i]
+        for bound, label in ((model.rate_upper[i], "max"), (model.rate_lower[i], "min")):
+            if np.isfinite(bound):
+                rate_rows.append(du - bound / u_scale[i] * sf0 * ds)
+                rate_names.append(f"rate_{name}_{label}")
+                rate_lo.append(-np.inf if label == "max" else 0.0)
+                rate_hi.append(0.0 if label == "max" else np.inf)
+    g_stage = ca.vertcat(*coll, x_end - x_next, h_path, *rate_rows)
+    stage = ca.Function(
+        "stage", [y, x_next, u_next, p], [dt, g_stage], ["y", "x_next", "u_next", "p"], ["dt", "g"]
+    )
+    row_names = (
+        tuple(f"coll{j}_{s}" for j in range(1, d + 1) for s in STATES)
+        + tuple(f"cont_{s}" for s in STATES)
+        + model.path_rows.names
+        + tuple(rate_names)
+    )
+    lbg_stage = np.concatenate([np.zeros(d * nx + nx), model.path_rows.lower, rate_lo])
+    ubg_stage = np.concatenate([np.zeros(d * nx + nx), model.path_rows.upper, rate_hi])
+
+    # ---- bounds -------------------------------------------------------------------
+    xl = np.tile(model.x_lower / x_scale, (n, 1))
+    xu = np.tile(model.x_upper / x_scale, (n, 1))
+    xl[:, 0] = n_lo / n_scale
+    xu[:, 0] = n_hi / n_scale
+    ul = np.tile(model.u_lower / u_scale, (n, 1))
+    uu = np.tile(model.u_upper / u_scale, (n, 1))
+    inf = np.full((n, d * nx), np.inf)
+    lbw = np.hstack([xl, ul, -inf]).ravel()
+    ubw = np.hstack([xu, uu, inf]).ravel()
+
+    # ---- track parameters -----------------------------------------------------------
+    s_k = np.asarray(track.s_m, dtype=float)
+    s_pts = s_k[:, None] + ds * tau[None, :]
+    kappa_pts = np.asarray(track.at(s_pts.ravel()).kappa_radpm).reshape(n, d + 1)
+    kappa_pts[:, 0] = track.kappa_radpm
+    track_params = np.zeros((n, n_p))
+    track_params[:, : d + 1] = kappa_pts
+    _check_curvature(track, n_lo, n_hi, kappa_pts)
+
+    return CollocationNLP(
+        model=model,
+        n_intervals=n,
+        ds_m=ds,
+        s_m=s_k,
+        friction=layout,
+        x_scale=x_scale,
+        u_scale=u_scale,
+        lbw=lbw,
+        ubw=ubw,
+        lbg=np.tile(lbg_stage, n),
+        ubg=np.tile(ubg_stage, n),
+        Q=_regularisation_matrix(model, n, u_scale),
+        stage=stage,
+        track_params=track_params,
+        row_names=row_names,
+        n_lo_m=n_lo,
+        n_hi_m=n_hi,
+    )
+
+
+def _check_curvature(track, n_lo: np.ndarray, n_hi: np.ndarray, kappa_pts: np.ndarray) -> None:
+    """Refuse a grid where 1 - n*kappa <= 0 for an allowed n (curvilinear coordinates break)."""
+    worst = np.minimum(1.0 - n_lo[:, None] * kappa_pts, 1.0 - n_hi[:, None] * kappa_pts)
+    k = int(np.argmin(np.min(worst, axis=1)))
+    if np.min(worst) <= 0.05:
+        raise InputError(
+            f"{track.source}: the reference line bends too sharply near s = {track.s_m[k]:.1f} m "
+            f"(x = {track.x_m[k]:.1f}, y = {track.y_m[k]:.1f}): 1 - n*kappa = {np.min(worst):.3f} "
+            "inside the track; smooth the line more (larger smoothing) or use a smaller ds"
+        )
+
+
+def _regularisation_matrix(model: VehicleModel, n: int, u_scale: np.ndarray) -> sp.csc_matrix:
+    """Q with 0.5 w'Qw = r_delta |D delta|^2 + r_F |D F*|^2, eq. (23)-(24), for scaled w.
+
+    D is the circulant difference matrix (23).  F* = F_drive + F_brake in units of
+    the regularisation's force unit; with torque vectoring the rear drive difference
+    is regularised with the same weight so that the split stays smooth.
+    """
+    veh = model.vehicle
+    reg = veh.regularisation
+    nx, nu = model.nx, model.nu
+    nb = nx + nu + DEGREE * nx
+    eye = sp.identity(n, format="csr")
+    diff = eye - sp.csr_matrix((np.ones(n), (np.arange(n), (np.arange(n) + 1) % n)), shape=(n, n))
+    force_unit = getattr(reg, "force_unit_n", 1.0)
+    combos: list[tuple[float, np.ndarray]] = []
+    delta_col = np.zeros(nu)
+    delta_col[model.controls.index("delta")] = u_scale[model.controls.index("delta")]
+    combos.append((reg.r_delta, delta_col))
+    f_col = np.zeros(nu)
+    f_col[list(model.force_controls)] = u_scale[list(model.force_controls)] / force_unit
+    combos.append((reg.r_force, f_col))
+    if model.drive_pair:
+        tv_col = np.zeros(nu)
+        i, j = model.drive_pair
+        tv_col[i], tv_col[j] = u_scale[i] / force_unit, -u_scale[j] / force_unit
+        combos.append((reg.r_force, tv_col))
+    # selection of U_k inside the blocks: column k*nb + nx + i
+    rows = np.arange(n)
+    Q = sp.csc_matrix((n * nb, n * nb))
+    for weight, col in combos:
+        if weight == 0.0:
+            continue
+        nz = np.flatnonzero(col)
+        sel = sp.csr_matrix(
+            (np.tile(col[nz], n), (np.repeat(rows, nz.size), (rows[:, None] * nb + nx + nz[None, :]).ravel())),
+            shape=(n, n * nb),
+        )
+        M = diff @ sel
+        Q = Q + 2.0 * weight * (M.T @ M)
+    Q = sp.csc_matrix(Q)
+    Q.sum_duplicates()
+    Q.sort_indices()
+    return Q

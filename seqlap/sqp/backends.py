@@ -1,0 +1,248 @@
+"""QP back ends behind one small interface: ``osqp``, ``clarabel``, ``cvxpy``.
+
+Each back end solves :class:`seqlap.sqp.qp.QP` instances of one fixed pattern.  It is
+set up on the first call and afterwards only receives new values (OSQP's and
+Clarabel's data updates, cvxpy's parameters), so factorisation patterns and the
+symbolic analysis are reused across SQP iterations and replans.
+
+All back ends return duals in one convention: at the solution
+``P z + c + A' y + y_b = 0`` with y >= 0 on active upper bounds and y <= 0 on active
+lower bounds (rows ``y``, variable bounds ``y_b``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+
+from seqlap.errors import InputError
+from seqlap.sqp.qp import QP
+
+BIG = 1e20  # stands for infinity in the solvers
+
+
+@dataclass(frozen=True)
+class QPResult:
+    """Outcome of one QP solve.
+
+    Attributes:
+        status: ``solved``, ``inaccurate`` (usable, lower accuracy), ``infeasible``,
+            ``max_iterations``, ``failed``.
+        z: (n_z,) primal solution; y: (m,) row duals; y_bounds: (n_z,) bound duals.
+        iterations: the solver's iterations; time_s: wall time of setup/update + solve.
+    """
+
+    status: str
+    z: np.ndarray
+    y: np.ndarray
+    y_bounds: np.ndarray
+    iterations: int
+    time_s: float
+
+
+class QPBackend:
+    """Interface of a QP back end."""
+
+    name = "base"
+
+    def solve(self, qp: QP, z0: np.ndarray | None = None, y0: np.ndarray | None = None) -> QPResult:
+        raise NotImplementedError
+
+
+class OSQPBackend(QPBackend):
+    """OSQP's own API: bounds as identity rows, update of values, primal-dual warm start."""
+
+    name = "osqp"
+    DEFAULTS: dict[str, Any] = {
+        "eps_abs": 1e-6,
+        "eps_rel": 1e-6,
+        "max_iter": 20000,
+        "polishing": True,
+        "polish_refine_iter": 5,
+        "verbose": False,
+        "warm_starting": True,
+        "adaptive_rho": True,
+        "check_termination": 10,
+        "scaling": 10,
+    }
+
+    def __init__(self, settings: dict[str, Any] | None = None):
+        import osqp  # noqa: F401  (import error surfaces at construction)
+
+        self.settings = {**self.DEFAULTS, **(settings or {})}
+        self._solver = None
+        self._eye: sp.csc_matrix | None = None
+
+    def _stack(self, qp: QP):
+        n = qp.P.shape[0]
+        if self._eye is None:
+            self._eye = sp.identity(n, format="csc")
+        A = sp.vstack([qp.A, self._eye], format="csc")
+        l = np.clip(np.concatenate([qp.l, qp.lb]), -BIG, BIG)
+        u = np.clip(np.concatenate([qp.u, qp.ub]), -BIG, BIG)
+        return A, l, u
+
+    def solve(self, qp: QP, z0=None, y0=None) -> QPResult:
+        import osqp
+
+        t0 = time.perf_counter()
+        A, l, u = self._stack(qp)
+        m = qp.A.shape[0]
+        if self._solver is None:
+            self._solver = osqp.OSQP()
+            self._solver.setup(qp.P, qp.c, A, l, u, **self.settings)
+        else:
+            self._solver.update(q=qp.c, l=l, u=u, Px=qp.P.data, Ax=A.data)
+        if z0 is not None:
+            self._solver.warm_start(x=z0, y=y0 if y0 is not None else None)
+        res = self._solver.solve()
+        elapsed = time.perf_counter() - t0
+        status = _osqp_status(res.info.status)
+        z = np.asarray(res.x, dtype=float)
+        y = np.asarray(res.y, dtype=float)
+        if z.size != qp.P.shape[0] or not np.all(np.isfinite(z)):
+            status = "failed" if status in ("solved", "inaccurate") else status
+            z = np.zeros(qp.P.shape[0])
+            y = np.zeros(A.shape[0])
+        return QPResult(status, z, y[:m], y[m:], int(res.info.iter), elapsed)
+
+
+def _osqp_status(text: str) -> str:
+    text = str(text).lower()
+    if text == "solved":
+        return "solved"
+    if "inaccurate" in text and "infeasible" not in text:
+        return "inaccurate"
+    if "infeasible" in text:
+        return "infeasible"
+    if "maximum iterations" in text or "max_iter" in text:
+        return "max_iterations"
+    return "failed"
+
+
+class ClarabelBackend(QPBackend):
+    """Clarabel's own API: rows split into zero and nonnegative cones once."""
+
+    name = "clarabel"
+    DEFAULTS: dict[str, Any] = {
+        "verbose": False,
+        "tol_gap_abs": 1e-9,
+        "tol_gap_rel": 1e-9,
+        "tol_feas": 1e-9,
+        "max_iter": 200,
+        "presolve_enable": False,
+        "input_sparse_dropzeros": False,
+        "equilibrate_enable": True,
+    }
+
+    def __init__(self, settings: dict[str, Any] | None = None):
+        import clarabel  # noqa: F401
+
+        self.settings = {**self.DEFAULTS, **(settings or {})}
+        self._solver = None
+        self._layout = None
+
+    def _build(self, qp: QP):
+        """Stack [A_eq; A_up; -A_lo; I_ub; -I_lb] once; remember the index maps."""
+        m = qp.A.shape[0]
+        n = qp.P.shape[0]
+        eq = np.isfinite(qp.l) & np.isfinite(qp.u) & (qp.l == qp.u)
+        up = ~eq & np.isfinite(qp.u)
+        lo = ~eq & np.isfinite(qp.l)
+        ub = np.isfinite(qp.ub)
+        lb = np.isfinite(qp.lb)
+        eye = sp.identity(n, format="csr")
+        Ar = qp.A.tocsr()
+        blocks = [Ar[eq], Ar[up], -Ar[lo], eye[ub], -eye[lb]]
+        A = sp.vstack(blocks, format="csc")
+        # data map: A.data = S @ [qp.A.data, 1] via pattern positions
+        self._layout = (eq, up, lo, ub, lb, m, n)
+        return A
+
+    def _rhs(self, qp: QP) -> np.ndarray:
+        eq, up, lo, ub, lb, _, _ = self._layout
+        return np.concatenate([qp.u[eq], qp.u[up], -qp.l[lo], qp.ub[ub], -qp.lb[lb]])
+
+    def solve(self, qp: QP, z0=None, y0=None) -> QPResult:
+        import clarabel
+
+        t0 = time.perf_counter()
+        if self._solver is None or self._pattern_changed(qp):
+            A = self._build(qp)
+            eq, up, lo, ub, lb, _, _ = self._layout
+            cones = [clarabel.ZeroConeT(int(eq.sum())), clarabel.NonnegativeConeT(int(up.sum() + lo.sum() + ub.sum() + lb.sum()))]
+            settings = clarabel.DefaultSettings()
+            for k, v in self.settings.items():
+                setattr(settings, k, v)
+            self._A_pattern = A
+            self._solver = clarabel.DefaultSolver(qp.P, qp.c, A, self._rhs(qp), cones, settings)
+        else:
+            A = self._stacked(qp)
+            self._solver.update(P=qp.P.data, q=qp.c, A=A.data, b=self._rhs(qp))
+        sol = self._solver.solve()
+        elapsed = time.perf_counter() - t0
+        eq, up, lo, ub, lb, m, n = self._layout
+        zdual = np.asarray(sol.z, dtype=float)
+        # split duals back: Clarabel's z >= 0 on Ax + s = b
+        c = np.cumsum([0, eq.sum(), up.sum(), lo.sum(), ub.sum(), lb.sum()])
+        y = np.zeros(m)
+        y[eq] = zdual[c[0] : c[1]]
+        y[up] += zdual[c[1] : c[2]]
+        y[lo] -= zdual[c[2] : c[3]]
+        yb = np.zeros(n)
+        yb[ub] += zdual[c[3] : c[4]]
+        yb[lb] -= zdual[c[4] : c[5]]
+        status = _clarabel_status(str(sol.status))
+        z = np.asarray(sol.x, dtype=float)
+        return QPResult(status, z, y, yb, int(sol.iterations), elapsed)
+
+    def _pattern_changed(self, qp: QP) -> bool:
+        eq, up, lo, ub, lb, _, _ = self._layout
+        e2 = np.isfinite(qp.l) & np.isfinite(qp.u) & (qp.l == qp.u)
+        return not (
+            np.array_equal(eq, e2)
+            and np.array_equal(up, ~e2 & np.isfinite(qp.u))
+            and np.array_equal(lo, ~e2 & np.isfinite(qp.l))
+            and np.array_equal(ub, np.isfinite(qp.ub))
+            and np.array_equal(lb, np.isfinite(qp.lb))
+        )
+
+    def _stacked(self, qp: QP) -> sp.csc_matrix:
+        eq, up, lo, ub, lb, _, n = self._layout
+        eye = sp.identity(n, format="csr")
+        Ar = qp.A.tocsr()
+        return sp.vstack([Ar[eq], Ar[up], -Ar[lo], eye[ub], -eye[lb]], format="csc")
+
+
+def _clarabel_status(text: str) -> str:
+    text = text.lower()
+    if text == "solved":
+        return "solved"
+    if "almostsolved" in text or "almost" in text:
+        return "inaccurate"
+    if "infeasible" in text:
+        return "infeasible"
+    if "maxiterations" in text or "maxtime" in text:
+        return "max_iterations"
+    return "failed"
+
+
+BACKENDS: dict[str, type[QPBackend]] = {
+    "osqp": OSQPBackend,
+    "clarabel": ClarabelBackend,
+}
+
+
+def make_backend(name: str, settings: dict[str, Any] | None = None) -> QPBackend:
+    """A QP back end by name (``osqp``, ``clarabel``, ``cvxpy``)."""
+    if name == "cvxpy":
+        from seqlap.sqp.cvxpy_backend import CvxpyBackend
+
+        return CvxpyBackend(settings)
+    if name not in BACKENDS:
+        raise InputError(f"unknown QP back end {name!r}: choose osqp, clarabel or cvxpy")
+    return BACKENDS[name](settings)

@@ -1,0 +1,189 @@
+"""The SQP's QP subproblem: fixed sparsity, assembled from condensed stage blocks.
+
+The QP, in the reduced step d = (da_0, ..., da_N-1) and the elastic slacks s::
+
+    min  0.5 d'(H + Q_aa) d + q'd + nu * sum(s)
+    s.t. lo <= A_d d + A_s s <= hi       (the NLP's non-local rows, linearised)
+         lb <= d <= ub,  0 <= s <= inf    (variable bounds intersected with the
+                                           trust-region box, slacks)
+
+Each non-local row of interval k involves da_k and, for continuity and rate rows,
+da_k+1.  Every equality row has two slacks (s+ - s-), every one-sided row one, so the
+QP is always feasible (Fletcher's Sl1QP).  The sparsity of P and A is fixed when the
+structure is built; each SQP iteration only refills values through precomputed
+assembly maps, so the QP back ends can keep their factorisation patterns.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+
+def _upper(M: sp.spmatrix) -> sp.csc_matrix:
+    return sp.triu(M, format="csc")
+
+
+@dataclass
+class QP:
+    """One QP instance in the form min 0.5 z'Pz + c'z s.t. l <= Az <= u, lb <= z <= ub.
+
+    P is upper triangular CSC with the structure's fixed pattern; A is CSC with a
+    fixed pattern.  ``n_d`` leading variables are the step, the rest slacks.
+    """
+
+    P: sp.csc_matrix
+    c: np.ndarray
+    A: sp.csc_matrix
+    l: np.ndarray
+    u: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
+    n_d: int
+
+
+class QPStructure:
+    """Fixed QP pattern for one NLP's condensed linearisation.
+
+    Args:
+        n: intervals N.
+        na: reduced variables per interval.
+        n_o: non-local rows per interval.
+        lo_stage, hi_stage: (n_o,) bounds of the non-local rows of an interval.
+        J_next: (n_o, m) constant derivative of the rows w.r.t. the next interval's
+            reduced variables at columns ``next_cols`` (m,) of da_k+1.
+        Q_aa: (N*na, N*na) constant PSD regularisation in reduced variables.
+    """
+
+    def __init__(
+        self,
+        n: int,
+        na: int,
+        n_o: int,
+        lo_stage: np.ndarray,
+        hi_stage: np.ndarray,
+        J_next: np.ndarray,
+        next_cols: np.ndarray,
+        Q_aa: sp.csc_matrix,
+    ):
+        self.n, self.na, self.n_o = n, na, n_o
+        self.n_d = n * na
+        lo_stage = np.asarray(lo_stage, float)
+        hi_stage = np.asarray(hi_stage, float)
+        self.lo_stage, self.hi_stage = lo_stage, hi_stage
+        eq = np.isfinite(lo_stage) & np.isfinite(hi_stage) & (lo_stage == hi_stage)
+        # slack signs per stage row: +1 helps a row below its lower bound, -1 above upper
+        signs: list[list[float]] = []
+        for i in range(n_o):
+            s = []
+            if np.isfinite(lo_stage[i]) or eq[i]:
+                s.append(+1.0)
+            if np.isfinite(hi_stage[i]) or eq[i]:
+                s.append(-1.0)
+            if eq[i]:
+                s = [+1.0, -1.0]
+            signs.append(s)
+        n_s_stage = sum(len(s) for s in signs)
+        self.n_s = n * n_s_stage
+        self.n_z = self.n_d + self.n_s
+        self.m = n * n_o
+
+        # ---- A: stage Jacobian blocks (variable), next-block couplings and slacks (constant)
+        k = np.arange(n)
+        row_k = (k[:, None] * n_o + np.arange(n_o)[None, :])  # (N, n_o)
+        # variable entries in J_o order (N, n_o, na)
+        r_var = np.repeat(row_k[:, :, None], na, axis=2).ravel()
+        c_var = np.broadcast_to((k[:, None, None] * na + np.arange(na)[None, None, :]), (n, n_o, na)).ravel()
+        # constant next-interval entries
+        jr, jc = np.nonzero(J_next)
+        r_next = (row_k[:, jr]).ravel()
+        c_next = (((k[:, None] + 1) % n) * na + np.asarray(next_cols)[jc][None, :]).ravel()
+        v_next = np.tile(J_next[jr, jc], n)
+        # slacks
+        s_rows, s_vals = [], []
+        for i, s in enumerate(signs):
+            for sign in s:
+                s_rows.append(i)
+                s_vals.append(sign)
+        s_rows = np.array(s_rows)
+        r_s = (row_k[:, s_rows]).ravel()
+        c_s = self.n_d + np.arange(self.n_s)
+        v_s = np.tile(np.array(s_vals), n)
+        rows = np.concatenate([r_var, r_next, r_s])
+        cols = np.concatenate([c_var, c_next, c_s])
+        n_var = r_var.size
+        self._A, self._A_map, self._A_const = _assembly(rows, cols, (self.m, self.n_z), n_var,
+                                                         np.concatenate([v_next, v_s]))
+
+        # ---- P: block-diagonal reduced Hessians (variable) + Q_aa (constant)
+        iu, ju = np.triu_indices(na)
+        pr = (k[:, None] * na + iu[None, :]).ravel()
+        pc = (k[:, None] * na + ju[None, :]).ravel()
+        Qu = _upper(sp.csc_matrix(Q_aa)).tocoo()
+        rows = np.concatenate([pr, Qu.row])
+        cols = np.concatenate([pc, Qu.col])
+        self._P, self._P_map, self._P_const = _assembly(
+            rows, cols, (self.n_z, self.n_z), pr.size, Qu.data
+        )
+        self._iu, self._ju = iu, ju
+        self.Q_aa = sp.csc_matrix(Q_aa)
+
+    def build(
+        self,
+        H: np.ndarray,
+        q: np.ndarray,
+        J_o: np.ndarray,
+        g_o: np.ndarray,
+        lb: np.ndarray,
+        ub: np.ndarray,
+        nu_penalty: float,
+    ) -> QP:
+        """Fill the pattern.
+
+        Args:
+            H: (N, na, na) convexified reduced Hessian blocks.
+            q: (N*na,) linear term of the step (gradient incl. regularisation).
+            J_o: (N, n_o, na) reduced Jacobian; g_o: (N, n_o) row values.
+            lb, ub: (N*na,) step bounds (variable bounds and trust region).
+            nu_penalty: l1 penalty weight on the slacks.
+        """
+        P = self._P.copy()
+        P.data = self._P_map @ H[:, self._iu, self._ju].ravel() + self._P_const
+        A = self._A.copy()
+        A.data = self._A_map @ J_o.ravel() + self._A_const
+        c = np.concatenate([q, np.full(self.n_s, nu_penalty)])
+        l = (self.lo_stage[None, :] - g_o).ravel()
+        u = (self.hi_stage[None, :] - g_o).ravel()
+        lbz = np.concatenate([lb, np.zeros(self.n_s)])
+        ubz = np.concatenate([ub, np.full(self.n_s, np.inf)])
+        return QP(P=P, c=c, A=A, l=l, u=u, lb=lbz, ub=ubz, n_d=self.n_d)
+
+
+def _assembly(rows, cols, shape, n_var, const_vals):
+    """CSC pattern of (rows, cols) and the map values -> data.
+
+    The first ``n_var`` entries get their values per build through the returned
+    sparse map; the rest are the constants ``const_vals``.  Duplicates are summed.
+    """
+    nnz = rows.size
+    M = sp.csc_matrix((np.arange(1, nnz + 1, dtype=float), (rows, cols)), shape=shape)
+    # recover, for each csc position, which original entries landed there
+    coo = sp.coo_matrix((np.ones(nnz), (rows, cols)), shape=shape).tocsc()
+    coo.sum_duplicates()
+    coo.sort_indices()
+    pattern = coo.copy()
+    # position of each original entry in the csc data array
+    key_pat = pattern.indices.astype(np.int64) + shape[0] * np.repeat(
+        np.arange(shape[1], dtype=np.int64), np.diff(pattern.indptr)
+    )
+    key_ent = rows.astype(np.int64) + shape[0] * cols.astype(np.int64)
+    pos = np.searchsorted(key_pat, key_ent)
+    del M
+    nnz_p = pattern.nnz
+    var_map = sp.csr_matrix((np.ones(n_var), (pos[:n_var], np.arange(n_var))), shape=(nnz_p, n_var))
+    const = np.zeros(nnz_p)
+    np.add.at(const, pos[n_var:], const_vals)
+    pattern.data = np.zeros(nnz_p)
+    return pattern, var_map, const

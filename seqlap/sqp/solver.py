@@ -1,0 +1,392 @@
+"""Trust-region SQP with an l1 exact-penalty merit function (Sl1QP) on the collocation NLP.
+
+Each iteration (see :mod:`seqlap.sqp.linearise` for the linearisation):
+
+1. Linearise and condense the NLP at w (derivatives from CasADi, batched over
+   intervals), convexify the reduced Hessian blocks.
+2. Check the KKT conditions: primal infeasibility of the NLP's rows and bounds (in
+   the NLP's own units), stationarity of the Lagrangian and complementarity, scaled
+   as IPOPT scales its dual and complementarity errors.
+3. Solve the elastic QP inside the trust region (an infinity-norm box on the scaled
+   reduced step), always feasible thanks to l1-penalised slacks.
+4. Evaluate the merit phi = f + nu*||violation||_1 at the trial point; accept when
+   the actual reduction is at least eta times the QP's predicted reduction; update
+   the radius from that ratio; a rejected step gets one second-order correction.
+
+The multipliers follow IPOPT's sign convention: grad f + J'lam_g + lam_x = 0.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from seqlap.collocation import CollocationNLP
+from seqlap.sqp.backends import make_backend
+from seqlap.sqp.linearise import Linearizer
+from seqlap.sqp.qp import QPStructure
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SQPOptions:
+    """Settings of the SQP (scaled units unless stated).
+
+    Attributes:
+        qp: QP back end (``osqp``, ``clarabel``, ``cvxpy``).
+        max_iter: outer iterations.
+        tol_primal: largest violation of a row or bound, in the NLP's units.
+        tol_dual: stationarity, scaled like IPOPT's dual infeasibility.
+        tol_compl: complementarity, scaled like IPOPT's.
+        acceptable_*: the looser level reported as ``acceptable`` when the iteration
+            cannot make progress any more.
+        radius_init, radius_max, radius_min: trust-region radius (infinity norm of
+            the scaled step).
+        eta: smallest ratio of actual to predicted merit reduction that accepts a step.
+        penalty_init: initial l1 penalty weight; it grows with the multipliers.
+        min_eig: floor of the mirrored eigenvalues of the reduced Hessian blocks.
+        qp_settings: options passed to the QP back end.
+        callback: called with each iteration's log record (a dict).
+    """
+
+    qp: str = "osqp"
+    max_iter: int = 150
+    tol_primal: float = 1e-6
+    tol_dual: float = 1e-6
+    tol_compl: float = 1e-6
+    acceptable_primal: float = 1e-5
+    acceptable_dual: float = 1e-4
+    acceptable_compl: float = 1e-4
+    radius_init: float = 1.0
+    radius_max: float = 10.0
+    radius_min: float = 1e-9
+    eta: float = 1e-4
+    penalty_init: float = 10.0
+    penalty_max: float = 1e9
+    min_eig: float = 1e-6
+    qp_settings: dict[str, Any] = field(default_factory=dict)
+    callback: Callable[[dict[str, Any]], None] | None = None
+
+
+@dataclass(frozen=True)
+class SQPResult:
+    """Outcome of one SQP solve.
+
+    Attributes:
+        status: ``optimal``, ``acceptable``, ``max_iterations``, ``infeasible``, ``failed``.
+        w: (n_w,) scaled primal point (the last accepted iterate).
+        lam_g: (n_g,) row multipliers in the NLP's row order.
+        objective: f(w) [s] (lap time plus regularisation).
+        iterations: outer iterations; qp_iterations: the back end's, summed.
+        solve_time_s: wall time.
+        kkt: final residuals (``primal``, ``dual``, ``compl``).
+        history: one dict per iteration (the iteration log).
+        timings: seconds per phase, summed over iterations.
+    """
+
+    status: str
+    w: np.ndarray
+    lam_g: np.ndarray
+    objective: float
+    iterations: int
+    qp_iterations: int
+    solve_time_s: float
+    kkt: dict[str, float]
+    history: list[dict[str, Any]]
+    timings: dict[str, float]
+
+
+class SQPSolver:
+    """The SQP on one NLP: derivative functions, QP pattern and back end built once."""
+
+    def __init__(self, nlp: CollocationNLP, options: SQPOptions | None = None):
+        self.nlp = nlp
+        self.options = options or SQPOptions()
+        t0 = time.perf_counter()
+        self.lin = Linearizer(nlp, min_eig=self.options.min_eig)
+        lin = self.lin
+        n, na = nlp.n_intervals, lin.na
+        # regularisation in reduced variables
+        a_idx = (np.arange(n)[:, None] * nlp.n_blk + lin.a_v[None, :]).ravel()
+        self.a_idx = a_idx
+        l_idx = (np.arange(n)[:, None] * nlp.n_blk + lin.loc_v[None, :]).ravel()
+        self.l_idx = l_idx
+        Q = nlp.Q.tocsc()
+        if Q[l_idx][:, :].nnz:
+            raise AssertionError("regularisation must not act on local variables")
+        self.Q_aa = Q[a_idx][:, a_idx].tocsc()
+        ngs = nlp.n_g_stage
+        self.lo_o = nlp.lbg[:ngs][lin.oth_r]
+        self.hi_o = nlp.ubg[:ngs][lin.oth_r]
+        self.structure = QPStructure(
+            n, na, lin.n_o, self.lo_o, self.hi_o, lin.J_next_o, lin.next_cols_in_a, self.Q_aa
+        )
+        self.backend = make_backend(self.options.qp, self.options.qp_settings)
+        self._values = nlp.stage.map(n)
+        self.build_time_s = time.perf_counter() - t0
+
+    # ---- helpers ---------------------------------------------------------------------
+    def _values_at(self, w: np.ndarray, P: np.ndarray) -> tuple[float, np.ndarray]:
+        """Objective and rows (N, n_gs) at w."""
+        nlp = self.nlp
+        nx, nu = nlp.nx, nlp.nu
+        Y = nlp.blocks(w)
+        Yn = np.roll(Y, -1, axis=0)
+        dt, g = self._values(Y.T, Yn[:, :nx].T, Yn[:, nx : nx + nu].T, P.T)
+        f = float(np.sum(np.asarray(dt)) + 0.5 * w @ (nlp.Q @ w))
+        return f, np.asarray(g).T
+
+    def _violation(self, g: np.ndarray) -> np.ndarray:
+        """Violation of each row (N, n_gs) in the NLP's units."""
+        ngs = self.nlp.n_g_stage
+        lo, hi = self.nlp.lbg[:ngs], self.nlp.ubg[:ngs]
+        return np.maximum(lo - g, 0.0) + np.maximum(g - hi, 0.0)
+
+    def _kkt(self, lin, w: np.ndarray, lam_o: np.ndarray) -> dict[str, float]:
+        """Primal, dual and complementarity residuals at w (IPOPT-style scaling)."""
+        nlp = self.nlp
+        n, nb, ngs = nlp.n_intervals, nlp.n_blk, nlp.n_g_stage
+        nx, nu = nlp.nx, nlp.nu
+        lam = np.zeros((n, ngs))
+        lam[:, self.lin.loc_r] = lin.lam_local
+        lam[:, self.lin.oth_r] = lam_o
+        r = np.einsum("kgb,kg->kb", lin.J_full, lam) + lin.grad_dt
+        r_next = lam @ self.lin.fns.j_next  # (N, nx+nu): derivative w.r.t. next X, U
+        r[:, : nx + nu] += np.roll(r_next, 1, axis=0)
+        r = r.ravel() + nlp.Q @ w
+        # bound multipliers lam_x = -r, attributed to the bound their sign points to
+        lbw, ubw = nlp.lbw, nlp.ubw
+        lam_x = -r
+        need_lo = lam_x < 0.0
+        bound_ok = np.where(need_lo, np.isfinite(lbw), np.isfinite(ubw)) | (r == 0.0)
+        dual = np.where(bound_ok, 0.0, np.abs(r))
+        dist_b = np.where(need_lo, w - lbw, ubw - w)
+        compl_b = np.where(bound_ok, np.abs(lam_x) * np.minimum(np.abs(dist_b), 1e20), 0.0)
+        lam_x = np.where(bound_ok, lam_x, 0.0)
+        lo, hi = nlp.lbg[:ngs], nlp.ubg[:ngs]
+        g = lin.g
+        dist_hi = np.where(np.isfinite(hi), hi - g, np.inf)
+        dist_lo = np.where(np.isfinite(lo), g - lo, np.inf)
+        eq = (lo == hi)[None, :]
+        compl_rows = np.where(
+            eq,
+            0.0,
+            np.where(lam > 0, lam * np.minimum(np.abs(dist_hi), 1e20), -lam * np.minimum(np.abs(dist_lo), 1e20)),
+        )
+        # multipliers of the wrong sign for a one-sided row are dual infeasibility
+        wrong = np.where(~np.isfinite(hi)[None, :] & (lam > 0), lam, 0.0) + np.where(
+            ~np.isfinite(lo)[None, :] & (lam < 0), -lam, 0.0
+        )
+        primal = float(np.max(self._violation(g), initial=0.0))
+        s_max = 100.0
+        n_tot = lam.size + lam_x.size
+        s_d = max(s_max, (np.abs(lam).sum() + np.abs(lam_x).sum()) / n_tot) / s_max
+        s_c = max(s_max, np.abs(lam_x).sum() / max(lam_x.size, 1)) / s_max
+        return {
+            "primal": primal,
+            "dual": float(max(np.max(dual), np.max(wrong))) / s_d,
+            "compl": float(max(np.max(compl_rows), np.max(compl_b))) / s_c,
+        }
+
+    # ---- the loop ---------------------------------------------------------------------
+    def solve(
+        self,
+        params: np.ndarray,
+        w0: np.ndarray,
+        lam_g0: np.ndarray | None = None,
+    ) -> SQPResult:
+        """Solve for stage parameters ``params`` (N, n_p) from the scaled ``w0``.
+
+        ``lam_g0`` (n_g,) warm-starts the multipliers (e.g. from a previous solve).
+        """
+        opt = self.options
+        nlp, lin_ = self.nlp, self.lin
+        n, na, ngs = nlp.n_intervals, lin_.na, nlp.n_g_stage
+        t_start = time.perf_counter()
+        P = np.asarray(params, dtype=float)
+        w = np.clip(np.asarray(w0, dtype=float).copy(), nlp.lbw, nlp.ubw)
+        if lam_g0 is not None:
+            lam_o = np.asarray(lam_g0, dtype=float).reshape(n, ngs)[:, lin_.oth_r].copy()
+        else:
+            lam_o = np.zeros((n, lin_.n_o))
+        radius = opt.radius_init
+        nu_pen = opt.penalty_init
+        history: list[dict[str, Any]] = []
+        timings = {"derivatives": 0.0, "condense": 0.0, "qp": 0.0, "merit": 0.0}
+        qp_iter_total = 0
+        status = "max_iterations"
+        z_warm = None
+        y_warm = None
+        kkt = {"primal": np.inf, "dual": np.inf, "compl": np.inf}
+        lin = None
+        it = 0
+        need_lin = True
+        for it in range(opt.max_iter + 1):
+            if need_lin:
+                lin = lin_.evaluate(w, P, lam_o)
+                timings["derivatives"] += lin.timings["jacobian"] + lin.timings["hessian"]
+                timings["condense"] += lin.timings["local"] + lin.timings["condense"]
+                kkt = self._kkt(lin, w, lam_o)
+            if (
+                kkt["primal"] <= opt.tol_primal
+                and kkt["dual"] <= opt.tol_dual
+                and kkt["compl"] <= opt.tol_compl
+            ):
+                status = "optimal"
+                break
+            if it == opt.max_iter:
+                break
+            # ---- QP
+            lam_max = max(np.max(np.abs(lam_o), initial=0.0), np.max(np.abs(lin.lam_local), initial=0.0))
+            nu_pen = min(max(nu_pen, 2.0 * lam_max + 1.0), opt.penalty_max)
+            wa = w[self.a_idx]
+            lb = np.maximum(nlp.lbw[self.a_idx] - wa, -radius)
+            ub = np.minimum(nlp.ubw[self.a_idx] - wa, radius)
+            q = lin.q.ravel() + (self.Q_aa @ wa)
+            qp = self.structure.build(lin.H, q, lin.J_o, lin.g_o, lb, ub, nu_pen)
+            res = self.backend.solve(qp, z_warm, y_warm)
+            qp_iter_total += res.iterations
+            timings["qp"] += res.time_s
+            if res.status not in ("solved", "inaccurate"):
+                record = self._record(it, lin.f, kkt, 0.0, radius, res, 0.0, "qp-" + res.status)
+                history.append(record)
+                self._emit(record)
+                radius *= 0.25
+                need_lin = False
+                z_warm = y_warm = None
+                if radius < opt.radius_min:
+                    status = "failed"
+                    break
+                continue
+            t_m = time.perf_counter()
+            d = res.z[: self.structure.n_d]
+            dm = d.reshape(n, na)
+            quad = float(q @ d + 0.5 * d @ _sym_matvec(qp.P, res.z)[: self.structure.n_d])
+            viol0 = self._violation(lin.g)
+            viol0_sum = float(viol0.sum())
+            r_lin = qp.A[:, : self.structure.n_d] @ d
+            viol_lin = float(np.sum(np.maximum(qp.l - r_lin, 0.0) + np.maximum(r_lin - qp.u, 0.0)))
+            pred = -quad + nu_pen * (viol0_sum - viol_lin)
+            w_trial = self._step(w, dm, lin)
+            f_t, g_t = self._values_at(w_trial, P)
+            viol_t = float(self._violation(g_t).sum())
+            phi0 = lin.f + nu_pen * viol0_sum
+            phi_t = f_t + nu_pen * viol_t
+            ared = phi0 - phi_t
+            ratio = ared / pred if pred > 0 else (1.0 if ared >= 0 else -1.0)
+            step_inf = float(np.max(np.abs(d), initial=0.0))
+            note = ""
+            if ratio < opt.eta and np.isfinite(phi_t):
+                # second-order correction: the rows at the trial point, same model
+                g_soc = lin.g_o + (g_t[:, lin_.oth_r] - (lin.g_o + np.einsum("koa,ka->ko", lin.J_o, dm)))
+                g_soc -= _next_term(lin_.J_next_o, lin_.next_cols_in_a, dm)
+                qp2 = self.structure.build(lin.H, q, lin.J_o, g_soc, lb, ub, nu_pen)
+                res2 = self.backend.solve(qp2, res.z, res.y)
+                qp_iter_total += res2.iterations
+                timings["qp"] += res2.time_s
+                if res2.status in ("solved", "inaccurate"):
+                    d2 = res2.z[: self.structure.n_d].reshape(n, na)
+                    w_soc = self._step(w, d2, lin)
+                    f_s, g_s = self._values_at(w_soc, P)
+                    phi_s = f_s + nu_pen * float(self._violation(g_s).sum())
+                    ratio_s = (phi0 - phi_s) / pred if pred > 0 else -1.0
+                    if ratio_s >= opt.eta:
+                        w_trial, ratio, res, note = w_soc, ratio_s, res2, "soc"
+                        phi_t = phi_s
+            timings["merit"] += time.perf_counter() - t_m
+            accepted = ratio >= opt.eta and np.isfinite(phi_t)
+            record = self._record(it, lin.f, kkt, step_inf, radius, res, ratio, note)
+            record["accepted"] = bool(accepted)
+            history.append(record)
+            self._emit(record)
+            if accepted:
+                w = w_trial
+                lam_o = res.y.reshape(n, lin_.n_o)
+                z_warm, y_warm = res.z, res.y
+                need_lin = True
+                if ratio > 0.75 and step_inf >= 0.99 * radius:
+                    radius = min(2.0 * radius, opt.radius_max)
+                elif ratio < 0.25:
+                    radius = max(0.5 * step_inf, opt.radius_min)
+            else:
+                radius = 0.25 * max(step_inf, opt.radius_min)
+                need_lin = False
+                if radius < opt.radius_min or step_inf < 1e-14:
+                    break
+        else:  # pragma: no cover - loop always breaks
+            pass
+        if status != "optimal":
+            status = self._final_status(kkt, radius)
+        lam_g = np.zeros((n, ngs))
+        if lin is not None:
+            lam_g[:, lin_.loc_r] = lin.lam_local
+        lam_g[:, lin_.oth_r] = lam_o
+        return SQPResult(
+            status=status,
+            w=w,
+            lam_g=lam_g.ravel(),
+            objective=float(lin.f) if lin is not None else np.nan,
+            iterations=it,
+            qp_iterations=qp_iter_total,
+            solve_time_s=time.perf_counter() - t_start,
+            kkt=kkt,
+            history=history,
+            timings=timings,
+        )
+
+    def _final_status(self, kkt: dict[str, float], radius: float) -> str:
+        opt = self.options
+        if (
+            kkt["primal"] <= opt.acceptable_primal
+            and kkt["dual"] <= opt.acceptable_dual
+            and kkt["compl"] <= opt.acceptable_compl
+        ):
+            return "acceptable"
+        if radius < opt.radius_min:
+            return "infeasible" if kkt["primal"] > opt.acceptable_primal else "failed"
+        return "max_iterations"
+
+    def _step(self, w: np.ndarray, dm: np.ndarray, lin) -> np.ndarray:
+        """w + full step: reduced part dm (N, na), local part e + E dm."""
+        nlp = self.nlp
+        Y = nlp.blocks(w).copy()
+        Y[:, self.lin.a_v] += dm
+        Y[:, self.lin.loc_v] += lin.e + np.einsum("kla,ka->kl", lin.E, dm)
+        return np.clip(Y.ravel(), nlp.lbw, nlp.ubw)
+
+    def _record(self, it, f, kkt, step, radius, res, ratio, note) -> dict[str, Any]:
+        return {
+            "iter": it,
+            "objective": f,
+            "inf_pr": kkt["primal"],
+            "inf_du": kkt["dual"],
+            "compl": kkt["compl"],
+            "step": step,
+            "radius": radius,
+            "qp_iter": res.iterations,
+            "qp_time_s": res.time_s,
+            "qp_status": res.status,
+            "ratio": ratio,
+            "note": note,
+        }
+
+    def _emit(self, record: dict[str, Any]) -> None:
+        if self.options.callback is not None:
+            self.options.callback(record)
+        log.debug("sqp %s", record)
+
+
+def _sym_matvec(P_upper, z: np.ndarray) -> np.ndarray:
+    """(P + P' - diag P) z for an upper-triangular P."""
+    return P_upper @ z + P_upper.T @ z - P_upper.diagonal() * z
+
+
+def _next_term(J_next: np.ndarray, next_cols: np.ndarray, dm: np.ndarray) -> np.ndarray:
+    """Contribution of the next interval's step to each interval's rows (N, n_o)."""
+    return np.roll(dm, -1, axis=0)[:, next_cols] @ J_next.T
