@@ -91,11 +91,17 @@ class IpoptSolver:
         nlp: the collocation NLP.
         options: IPOPT options overriding :data:`DEFAULT_OPTIONS` (``ipopt.`` prefix
             not needed).
+        expand: expand the NLP's MX graph into SX before solving (measured on a
+            217-interval lap: Hessian 12 ms instead of 36 ms per evaluation, build
+            4.7 s; JIT-compiling the MX graph instead gave 7 ms but a 12 s build).
     """
 
-    def __init__(self, nlp: CollocationNLP, options: dict[str, Any] | None = None):
+    def __init__(
+        self, nlp: CollocationNLP, options: dict[str, Any] | None = None, expand: bool = True
+    ):
         self.nlp = nlp
         self.options = {**DEFAULT_OPTIONS, **(options or {})}
+        self.expand = bool(expand)
         self._solvers: dict[bool, ca.Function] = {}
         t0 = time.perf_counter()
         self._solver(warm=False)
@@ -109,7 +115,10 @@ class IpoptSolver:
                 opts = {**opts, **WARM_START_OPTIONS}
             problem = {"x": sym["x"], "p": sym["p"], "f": sym["f"], "g": sym["g"]}
             self._solvers[warm] = ca.nlpsol(
-                "ipopt_ref", "ipopt", problem, {"ipopt": opts, "print_time": False}
+                "ipopt_ref",
+                "ipopt",
+                problem,
+                {"ipopt": opts, "print_time": False, "expand": self.expand},
             )
         return self._solvers[warm]
 

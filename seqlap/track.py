@@ -59,6 +59,7 @@ _METRIC_TARGET = 0.1  # smooth more locally where 1 - n*kappa at the inner bound
 _ADAPT_ROUNDS = 10  # at most this many rounds of local pre-filtering
 _ADAPT_SIGMA_M = 4.0  # standard deviation (m) of the Gaussian pre-filter
 _ADAPT_RADIUS_M = 25.0  # pre-filter the points within this arc length (m) of tight places
+_GRAZE_M = 2.0  # a normal missing the boundary by at most this much (m) still measures it
 _EXAMPLE_SMOOTHING = 0.1  # the example is exact geometry: fit it closely (m^2)
 _CSV_COLUMNS = "x_m,y_m,w_tr_right_m,w_tr_left_m"
 _COLUMN_NAMES = ("x_m", "y_m", "w_tr_right_m", "w_tr_left_m")
@@ -761,7 +762,10 @@ def _width_along_normals(
     Only boundary segments whose raw arc length lies within ``window_m`` of the grid
     point's (``s_raw``) are candidates; of the lines through the grid points the
     intersection nearest to the point is taken, and it must lie ahead (a hit behind
-    means the reference line left the track).
+    means the reference line left the track).  A normal that meets no segment (it
+    passes beside the tip of a nearly point-like inner boundary) takes the distance to
+    the foot of the nearest boundary vertex ahead, if that vertex is within
+    ``max(_GRAZE_M, distance / 2)`` of the normal.
     """
     m = len(boundary)
     raw_length = cum_raw[-1]
@@ -787,6 +791,16 @@ def _width_along_normals(
     group_start = np.cumsum(counts) - counts
     ahead = np.minimum.reduceat(np.where(hit & (t > 0.0), t, np.inf), group_start)
     behind = np.minimum.reduceat(np.where(hit & (t <= 0.0), -t, np.inf), group_start)
+    # A normal passing beside the tip of a bend's nearly point-like inner boundary
+    # meets no segment: take the boundary vertex closest to it instead, if close.
+    for k in np.flatnonzero(~np.isfinite(ahead) & ~np.isfinite(behind)):
+        mine = owner == k
+        along = ap[mine] @ direction[k]
+        off = np.abs(ap[mine, 0] * direction[k, 1] - ap[mine, 1] * direction[k, 0])
+        off = np.where(along > 0.0, off, np.inf)
+        best = int(np.argmin(off))
+        if off[best] <= max(_GRAZE_M, 0.5 * along[best]):
+            ahead[k] = along[best]
     bad = np.flatnonzero(~np.isfinite(ahead) | (behind < ahead))
     if bad.size:
         k = int(bad[0])
@@ -825,8 +839,8 @@ def _first_self_intersection(points: FloatArray) -> tuple[int, int] | None:
     Segment ``i`` joins ``points[i]`` and ``points[i+1]`` (wrapping).  Segments are cut
     into pieces no longer than ``h``; two pieces can only cross if their midpoints are
     within ``h``, so a k-d tree of the midpoints gives the candidate pairs, which are
-    tested exactly (crossing or touching; pieces sharing an end point and collinear
-    pieces are skipped).
+    tested exactly: crossing, or touching (an end point on the other piece, which
+    also catches collinear overlaps); pieces sharing an end point are skipped.
     """
     seg = np.roll(points, -1, axis=0) - points
     seg_len = np.hypot(*seg.T)
@@ -857,8 +871,17 @@ def _first_self_intersection(points: FloatArray) -> tuple[int, int] | None:
         np.where(np.abs(o) < tol, 0.0, o)
         for o in (orient(a, b, c), orient(a, b, d), orient(c, d, a), orient(c, d, b))
     )
-    collinear = (o1 == 0.0) & (o2 == 0.0)  # e.g. two pieces of one segment
-    cross = (o1 * o2 <= 0.0) & (o3 * o4 <= 0.0) & ~collinear
+
+    def on_segment(p: FloatArray, q: FloatArray, r: FloatArray) -> NDArray[np.bool_]:
+        eps = 1e-9 * h
+        lo, hi = np.minimum(p, q) - eps, np.maximum(p, q) + eps
+        return np.all((r >= lo) & (r <= hi), axis=1)
+
+    cross = (o1 * o2 < 0.0) & (o3 * o4 < 0.0)
+    cross |= (o1 == 0.0) & on_segment(a, b, c)
+    cross |= (o2 == 0.0) & on_segment(a, b, d)
+    cross |= (o3 == 0.0) & on_segment(c, d, a)
+    cross |= (o4 == 0.0) & on_segment(c, d, b)
     if not np.any(cross):
         return None
     first = int(np.argmax(cross))

@@ -1,0 +1,212 @@
+"""The Planner: what a vehicle's planning stack keeps between friction updates.
+
+``Planner`` builds the NLP and the solver state once (derivative functions, QP
+pattern and back end, or IPOPT's ``nlpsol``).  :meth:`Planner.solve` plans from
+scratch; :meth:`Planner.replan` takes a new friction map (or patches on the current
+one), refits the per-wheel coefficients, changes the NLP's parameters and
+warm-starts from the last solution.
+
+Threading: one Planner may be called from a background thread.  Its methods take
+an internal lock, so concurrent calls run one after the other.  The returned
+:class:`~seqlap.solution.Solution` objects are immutable and may be shared freely
+between threads; a Planner itself should be owned by one planning thread.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from seqlap.collocation import build_nlp
+from seqlap.errors import InputError
+from seqlap.friction import FrictionBasis, FrictionMap, fit_wheel_friction
+from seqlap.guess import initial_guess
+from seqlap.model import MODELS, build_model
+from seqlap.solution import Solution, make_solution
+from seqlap.track import Track
+from seqlap.vehicle import Vehicle, load_vehicle
+
+SOLVERS = ("sqp", "ipopt")
+DEFAULT_QP = "clarabel"
+
+
+def _as_friction(friction: FrictionMap | float | None) -> FrictionMap:
+    if friction is None:
+        return FrictionMap.constant(1.0)
+    if isinstance(friction, FrictionMap):
+        return friction
+    if isinstance(friction, (int, float)) and not isinstance(friction, bool):
+        if not np.isfinite(friction) or friction < 0:
+            raise InputError(f"friction coefficient mu = {friction} is invalid: give a value >= 0")
+        return FrictionMap.constant(float(friction))
+    raise InputError(
+        f"friction: expected a FrictionMap or a constant mu, got {type(friction).__name__}"
+    )
+
+
+class Planner:
+    """Time-optimal lap planner for one track, vehicle and model.
+
+    Args:
+        track: a prepared :class:`~seqlap.track.Track` or the path of a track CSV.
+        vehicle: a :class:`~seqlap.vehicle.Vehicle`, a preset name or a TOML path.
+        friction: a :class:`~seqlap.friction.FrictionMap` or a constant mu (default 1).
+        model: vehicle-model variant (see :data:`seqlap.model.MODELS`).
+        ds: grid step [m] when ``track`` is a path (default 3.0).
+        solver: ``sqp`` (default) or ``ipopt`` (the reference).
+        qp: QP back end of the SQP (``osqp``, ``clarabel``, ``cvxpy``).
+        tyres: ``extended`` or ``simple``.
+        basis: friction-fit basis (Gaussian by default, paper eq. 15).
+        solver_options: options for the solver (``SQPOptions`` fields or IPOPT options).
+    """
+
+    def __init__(
+        self,
+        track: Track | str | Path,
+        vehicle: Vehicle | str | Path = "devbot",
+        friction: FrictionMap | float | None = None,
+        *,
+        model: str = "double_track",
+        ds: float | None = None,
+        solver: str = "sqp",
+        qp: str = DEFAULT_QP,
+        tyres: str = "extended",
+        basis: FrictionBasis | None = None,
+        solver_options: dict[str, Any] | None = None,
+    ):
+        if solver not in SOLVERS:
+            raise InputError(f"unknown solver {solver!r}: choose one of {', '.join(SOLVERS)}")
+        if model not in MODELS:
+            raise InputError(f"unknown model {model!r}: choose one of {', '.join(MODELS)}")
+        t0 = time.perf_counter()
+        self.vehicle = vehicle if isinstance(vehicle, Vehicle) else load_vehicle(vehicle)
+        if isinstance(track, Track):
+            if ds is not None and abs(ds - track.ds_m) > 0.05 * ds:
+                raise InputError(
+                    f"ds = {ds} m differs from the prepared track's {track.ds_m:.3f} m: "
+                    "pass the track's path, or prepare the Track with that ds"
+                )
+            self.track = track
+        else:
+            self.track = Track.from_csv(track, ds_m=3.0 if ds is None else float(ds))
+        self.solver_name = solver
+        self.qp_name = qp if solver == "sqp" else None
+        self.basis = basis or FrictionBasis()
+        self.model = build_model(self.vehicle, model, tyres)
+        self.nlp = build_nlp(self.track, self.model, self.basis.kind, self.basis.n_coeffs)
+        options = dict(solver_options or {})
+        if solver == "sqp":
+            from seqlap.sqp.solver import SQPOptions, SQPSolver
+
+            self._solver: Any = SQPSolver(self.nlp, SQPOptions(qp=qp, **options))
+        else:
+            from reference.ipopt import IpoptSolver
+
+            self._solver = IpoptSolver(self.nlp, options)
+        self.build_time_s = time.perf_counter() - t0
+        self.friction = _as_friction(friction)
+        self._params = self._fit(self.friction)[0]
+        self._last: Solution | None = None
+        self._lock = threading.Lock()
+
+    # ---- public API ------------------------------------------------------------------
+    @property
+    def last(self) -> Solution | None:
+        """The latest solution (None before the first solve)."""
+        return self._last
+
+    def solve(self) -> Solution:
+        """Plan from scratch (initial guess from the track) with the current friction."""
+        with self._lock:
+            w0 = initial_guess(self.nlp, self._params)
+            sol = self._run(self._params, w0, None, fit_time_s=0.0, t_start=time.perf_counter())
+            self._last = sol
+            return sol
+
+    def replan(
+        self,
+        friction: FrictionMap | float | Sequence[Any] | None = None,
+        *,
+        cold: bool = False,
+    ) -> Solution:
+        """Replan after a friction update.
+
+        Args:
+            friction: the new map, a constant mu, or a sequence of patches applied on
+                top of the current map (``CirclePatch``, ``PolygonPatch``,
+                ``ScalePatch``).  None keeps the current map.
+            cold: solve from scratch instead of warm-starting (a check that the warm
+                start did not stop in a worse local optimum).
+
+        Returns:
+            The new solution; ``stats`` holds ``fit_time_s`` and the total time from
+            the call to the solution in ``total_time_s``.
+        """
+        with self._lock:
+            t_start = time.perf_counter()
+            if friction is None:
+                new_map = self.friction
+            elif isinstance(friction, (list, tuple)):
+                new_map = self.friction.patched(tuple(friction))
+            else:
+                new_map = _as_friction(friction)
+            params, fit_time = self._fit(new_map)
+            if cold or self._last is None:
+                w0 = initial_guess(self.nlp, params)
+                lam = None
+            else:
+                w0, lam = self._last.w, self._last.lam_g
+            sol = self._run(params, w0, lam, fit_time_s=fit_time, t_start=t_start)
+            self.friction, self._params, self._last = new_map, params, sol
+            return sol
+
+    # ---- internals ---------------------------------------------------------------------
+    def _fit(self, friction: FrictionMap) -> tuple[np.ndarray, float]:
+        t0 = time.perf_counter()
+        fit = fit_wheel_friction(
+            self.track,
+            self.vehicle,
+            friction,
+            self.basis,
+            n_lo_m=self.nlp.n_lo_m,
+            n_hi_m=self.nlp.n_hi_m,
+        )
+        self._fit_result = fit
+        return self.nlp.parameters(fit), time.perf_counter() - t0
+
+    def _run(self, params, w0, lam, *, fit_time_s: float, t_start: float) -> Solution:
+        if self.solver_name == "sqp":
+            res = self._solver.solve(params, w0, lam)
+            iterations, lam_g = res.iterations, res.lam_g
+            stats = {"kkt": res.kkt, "qp_iterations": res.qp_iterations, "timings": res.timings}
+            stats["history"] = res.history
+        else:
+            lam_x = None
+            if lam is not None and self._last is not None:
+                lam_x = self._last.stats.get("lam_x")
+            res = self._solver.solve(params, w0, lam, lam_x)
+            iterations, lam_g = res.iterations, res.lam_g
+            stats = {"return_status": res.return_status, "lam_x": res.lam_x}
+        total = time.perf_counter() - t_start
+        stats.update({"fit_time_s": fit_time_s, "total_time_s": total})
+        return make_solution(
+            self.nlp,
+            params,
+            res.w,
+            track=self.track,
+            friction=self._fit_result,
+            status=res.status,
+            solver=self.solver_name,
+            qp=self.qp_name,
+            iterations=iterations,
+            solve_time_s=res.solve_time_s,
+            build_time_s=self.build_time_s,
+            lam_g=lam_g,
+            stats=stats,
+            vehicle_name=self.vehicle.name,
+        )
