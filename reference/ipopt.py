@@ -91,17 +91,32 @@ class IpoptSolver:
         nlp: the collocation NLP.
         options: IPOPT options overriding :data:`DEFAULT_OPTIONS` (``ipopt.`` prefix
             not needed).
-        expand: expand the NLP's MX graph into SX before solving (measured on a
-            217-interval lap: Hessian 12 ms instead of 36 ms per evaluation, build
-            4.7 s; JIT-compiling the MX graph instead gave 7 ms but a 12 s build).
+        derivatives: how IPOPT's derivatives are built.  ``stage`` (default): from
+            the stage function's own SX derivatives, mapped over the intervals and
+            scattered into the global matrices
+            (:meth:`~seqlap.collocation.CollocationNLP.derivative_functions`);
+            ``expand``: CasADi expands the whole MX graph to SX and differentiates
+            it; ``mx``: CasADi differentiates the MX graph.  All three give the same
+            numbers; ``stage`` builds in about a second where ``expand`` took 18 s
+            (433 intervals) and 40 s (776), and evaluates as fast.
+        compiled: with ``stage``, JIT-compile the stage derivatives with the
+            system's C compiler (about 8 s once, evaluations 2-3 times faster);
+            falls back to the interpreted functions if compiling fails.
     """
 
     def __init__(
-        self, nlp: CollocationNLP, options: dict[str, Any] | None = None, expand: bool = True
+        self,
+        nlp: CollocationNLP,
+        options: dict[str, Any] | None = None,
+        derivatives: str = "stage",
+        compiled: bool = True,
     ):
+        if derivatives not in ("stage", "expand", "mx"):
+            raise ValueError(f"derivatives must be stage, expand or mx, got {derivatives!r}")
         self.nlp = nlp
         self.options = {**DEFAULT_OPTIONS, **(options or {})}
-        self.expand = bool(expand)
+        self.derivatives = derivatives
+        self.compiled = bool(compiled)
         self._solvers: dict[bool, ca.Function] = {}
         t0 = time.perf_counter()
         self._solver(warm=False)
@@ -109,17 +124,25 @@ class IpoptSolver:
 
     def _solver(self, warm: bool) -> ca.Function:
         if warm not in self._solvers:
-            sym = self.nlp.symbolic()
             opts = dict(self.options)
             if warm:
                 opts = {**opts, **WARM_START_OPTIONS}
+            solver_opts: dict[str, Any] = {"ipopt": opts, "print_time": False}
+            if self.derivatives == "stage":
+                try:
+                    funs = self.nlp.derivative_functions(compiled=self.compiled)
+                except RuntimeError:  # no working C compiler: interpreted derivatives
+                    self.compiled = False
+                    funs = self.nlp.derivative_functions(compiled=False)
+                sym = funs["_sym"]
+                solver_opts.update(
+                    grad_f=funs["grad_f"], jac_g=funs["jac_g"], hess_lag=funs["hess_lag"]
+                )
+            else:
+                sym = self.nlp.symbolic()
+                solver_opts["expand"] = self.derivatives == "expand"
             problem = {"x": sym["x"], "p": sym["p"], "f": sym["f"], "g": sym["g"]}
-            self._solvers[warm] = ca.nlpsol(
-                "ipopt_ref",
-                "ipopt",
-                problem,
-                {"ipopt": opts, "print_time": False, "expand": self.expand},
-            )
+            self._solvers[warm] = ca.nlpsol("ipopt_ref", "ipopt", problem, solver_opts)
         return self._solvers[warm]
 
     def solve(

@@ -206,7 +206,9 @@ class CollocationNLP:
         p[:, nk + 4 + 4 * nc : nk + 4 + 5 * nc] = centres
         p[:, -1] = sigma[:, 0]
         if not np.all(np.isfinite(p)):
-            raise InputError("friction fit contains NaN or inf: check the friction map covers the track")
+            raise InputError(
+                "friction fit contains NaN or inf: check the friction map covers the track"
+            )
         return p
 
     # ---- views -------------------------------------------------------------------
@@ -260,7 +262,7 @@ class CollocationNLP:
         p = ca.MX.sym("p", self.n_p * n)
         W = ca.reshape(w, nb, n)
         P = ca.reshape(p, self.n_p, n)
-        idx_next = list(range(1, n)) + [0]
+        idx_next = [*list(range(1, n)), 0]
         W_next = W[:, idx_next]
         dt, G = self.stage.map(n)(W, W_next[:nx, :], W_next[nx : nx + nu, :], P)
         Q = ca.DM(self.Q)
@@ -280,6 +282,119 @@ class CollocationNLP:
             }
         return self._nlp_cache["fun"]
 
+    def derivative_functions(self, compiled: bool = False) -> dict[str, ca.Function]:
+        """The NLP's functions with first and second derivatives assembled per stage.
+
+        Derivatives are taken of the small SX stage function once (Jacobian of g_k
+        with respect to (y_k, X_k+1, U_k+1), gradient of dt_k and the upper triangle
+        of the Hessian of lam_f*dt_k + lam_k'g_k with respect to y_k; g_k is linear
+        in X_k+1 and U_k+1, so these carry no second derivatives), mapped over the N
+        intervals and scattered into the global sparse matrices.  This gives the
+        same numbers as CasADi's automatic derivatives of :meth:`symbolic` at a small
+        fraction of the build time (the whole-NLP expansion and colouring are never
+        done).  The signatures are those ``nlpsol`` expects for its ``grad_f``,
+        ``jac_g`` and ``hess_lag`` options:
+
+        - ``f``: (x, p) -> f;  ``g``: (x, p) -> g
+        - ``grad_f``: (x, p) -> (f, grad_f)
+        - ``jac_g``: (x, p) -> (g, jac_g) with jac_g (n_g, n_w) sparse
+        - ``hess_lag``: (x, p, lam_f, lam_g) -> triu(H), H the Hessian of
+          lam_f*f + lam_g'g
+
+        Args:
+            compiled: JIT-compile the two stage functions to C (CasADi's ``shell``
+                compiler, i.e. the system's ``cc``); a few seconds more to build,
+                evaluations several times faster.
+        """
+        key = ("deriv", bool(compiled))
+        if key in self._nlp_cache:
+            return self._nlp_cache[key]
+        n, nx, nu, nb = self.n_intervals, self.nx, self.nu, self.n_blk
+        ng = self.n_g_stage
+        n_p = self.n_p
+        # ---- stage level (SX) ----
+        y = ca.SX.sym("y", nb)
+        xn = ca.SX.sym("x_next", nx)
+        un = ca.SX.sym("u_next", nu)
+        ps = ca.SX.sym("p", n_p)
+        lam_f = ca.SX.sym("lam_f")
+        lam = ca.SX.sym("lam", ng)
+        dt, g = self.stage(y, xn, un, ps)
+        z = ca.vertcat(y, xn, un)
+        jac = ca.jacobian(g, z)
+        grad_dt = ca.gradient(dt, y)
+        lag = lam_f * dt + ca.dot(lam, g)
+        hess_full = ca.hessian(lag, z)[0]
+        if hess_full[nb:, :].nnz() != 0:  # pragma: no cover - guards the stage layout
+            raise RuntimeError("stage rows must be linear in X_k+1 and U_k+1")
+        hess = ca.triu(hess_full[:nb, :nb])
+        jac_sp, hess_sp = jac.sparsity(), hess.sparsity()
+        fopts = {}
+        if compiled:
+            fopts = {
+                "jit": True,
+                "compiler": "shell",
+                "jit_options": {"flags": ["-O1"], "verbose": False},
+                "jit_temp_suffix": True,
+            }
+        stage_d = ca.Function(
+            "stage_derivs",
+            [y, xn, un, ps],
+            [dt, g, grad_dt, jac.nz[:]],
+            ["y", "x_next", "u_next", "p"],
+            ["dt", "g", "grad_dt", "jac_nz"],
+            fopts,
+        )
+        stage_h = ca.Function("stage_hess", [y, ps, lam_f, lam], [hess.nz[:]], fopts)
+        # ---- global sparsity and scatter permutations ----
+        k = np.arange(n)
+        k_next = (k + 1) % n
+        jr, jc = (np.asarray(a, dtype=np.int64) for a in jac_sp.get_triplet())
+        col_blk = np.where(jc < nb, 0, 1)  # own block or the next one
+        col_off = np.where(jc < nb, jc, jc - nb)  # X_k+1, U_k+1 sit at the block start
+        rows = (k[:, None] * ng + jr[None, :]).ravel()
+        cols = (np.where(col_blk[None, :] == 0, k[:, None], k_next[:, None]) * nb + col_off).ravel()
+        order = np.lexsort((rows, cols))
+        jac_global = ca.Sparsity.triplet(n * ng, n * nb, rows[order].tolist(), cols[order].tolist())
+        hr, hc = (np.asarray(a, dtype=np.int64) for a in hess_sp.get_triplet())
+        h_rows = (k[:, None] * nb + hr[None, :]).ravel()
+        h_cols = (k[:, None] * nb + hc[None, :]).ravel()
+        h_order = np.lexsort((h_rows, h_cols))
+        hess_global = ca.Sparsity.triplet(
+            n * nb, n * nb, h_rows[h_order].tolist(), h_cols[h_order].tolist()
+        )
+        # ---- whole NLP (MX over mapped SX functions) ----
+        w = ca.MX.sym("w", self.n_w)
+        p = ca.MX.sym("p", n_p * n)
+        lf = ca.MX.sym("lam_f")
+        lg = ca.MX.sym("lam_g", n * ng)
+        W = ca.reshape(w, nb, n)
+        P = ca.reshape(p, n_p, n)
+        idx_next = [*list(range(1, n)), 0]
+        W_next = W[:, idx_next]
+        dt_m, G, grad_m, jac_m = stage_d.map(n)(W, W_next[:nx, :], W_next[nx : nx + nu, :], P)
+        Q = _dm_from_scipy(self.Q)
+        f = ca.sum2(dt_m) + 0.5 * ca.dot(w, ca.mtimes(Q, w))
+        gvec = ca.vec(G)
+        grad_f = ca.vec(grad_m) + ca.mtimes(Q, w)
+        jac_g = ca.MX(jac_global, ca.vec(jac_m)[order.tolist()])
+        h_m = stage_h.map(n)(W, P, ca.repmat(lf, 1, n), ca.reshape(lg, ng, n))
+        hess_lag = ca.MX(hess_global, ca.vec(h_m)[h_order.tolist()]) + lf * _dm_from_scipy(
+            sp.csc_matrix(sp.triu(self.Q))
+        )
+        funs = {
+            "f": ca.Function("nlp_f", [w, p], [f], ["x", "p"], ["f"]),
+            "g": ca.Function("nlp_g", [w, p], [gvec], ["x", "p"], ["g"]),
+            "grad_f": ca.Function("nlp_grad_f", [w, p], [f, grad_f], ["x", "p"], ["f", "grad_f"]),
+            "jac_g": ca.Function("nlp_jac_g", [w, p], [gvec, jac_g], ["x", "p"], ["g", "jac_g"]),
+            "hess_lag": ca.Function(
+                "nlp_hess_l", [w, p, lf, lg], [hess_lag], ["x", "p", "lam_f", "lam_g"], ["hess"]
+            ),
+            "_sym": {"x": w, "p": p, "f": f, "g": gvec},
+        }
+        self._nlp_cache[key] = funs
+        return funs
+
     def flat_parameters(self, params: np.ndarray) -> np.ndarray:
         """(N, n_p) stage parameters as the flat vector the symbolic NLP takes."""
         return np.asarray(params, dtype=float).reshape(self.n_intervals, self.n_p).ravel()
@@ -297,6 +412,15 @@ class CollocationNLP:
         return float(np.max(viol_g, initial=0.0)), float(np.max(viol_w, initial=0.0))
 
 
+def _dm_from_scipy(a: sp.spmatrix) -> ca.DM:
+    """CasADi DM with the sparsity and values of a scipy sparse matrix."""
+    a = sp.csc_matrix(a)
+    a.sum_duplicates()
+    a.sort_indices()
+    sparsity = ca.Sparsity(a.shape[0], a.shape[1], a.indptr.tolist(), a.indices.tolist())
+    return ca.DM(sparsity, a.data.tolist())
+
+
 def _friction_expr(layout: FrictionLayout, n: ca.SX, coeffs: ca.SX, centres: ca.SX, sigma: ca.SX):
     """mu per wheel (4,) at lateral offset n [m] from the fit coefficients (4*nc,)."""
     nc = layout.n_coeffs
@@ -307,7 +431,9 @@ def _friction_expr(layout: FrictionLayout, n: ca.SX, coeffs: ca.SX, centres: ca.
     return ca.vertcat(*[ca.dot(coeffs[i * nc : (i + 1) * nc], basis) for i in range(4)])
 
 
-def build_nlp(track, model: VehicleModel, friction_kind: str = "gaussian", n_coeffs: int = 11) -> CollocationNLP:
+def build_nlp(
+    track, model: VehicleModel, friction_kind: str = "gaussian", n_coeffs: int = 11
+) -> CollocationNLP:
     """Transcribe the minimum-lap-time problem on ``track`` with ``model``.
 
     Args:
@@ -481,7 +607,10 @@ def _regularisation_matrix(model: VehicleModel, n: int, u_scale: np.ndarray) -> 
             continue
         nz = np.flatnonzero(col)
         sel = sp.csr_matrix(
-            (np.tile(col[nz], n), (np.repeat(rows, nz.size), (rows[:, None] * nb + nx + nz[None, :]).ravel())),
+            (
+                np.tile(col[nz], n),
+                (np.repeat(rows, nz.size), (rows[:, None] * nb + nx + nz[None, :]).ravel()),
+            ),
             shape=(n, n * nb),
         )
         M = diff @ sel

@@ -9,6 +9,7 @@ car on the reference line (n = xi = beta = 0, yaw rate v*kappa, kinematic steeri
 
 from __future__ import annotations
 
+import casadi as ca
 import numpy as np
 
 from seqlap.collocation import CollocationNLP
@@ -18,6 +19,24 @@ from seqlap.collocation import CollocationNLP
 GRIP_USAGE = 0.85
 #: Lowest friction coefficient the guess assumes (a mu = 0 spot still gets a speed).
 MU_FLOOR = 0.3
+
+
+#: Standard deviation [m] of the Gaussian the guess smooths the curvature with (the
+#: car follows a spike of the reference line's curvature with n and xi, not exactly).
+KAPPA_SMOOTHING_M = 6.0
+
+
+def _smoothed(values: np.ndarray, sigma: float) -> np.ndarray:
+    """Periodic Gaussian smoothing with standard deviation ``sigma`` grid steps."""
+    if sigma <= 0.0:
+        return values
+    half = int(np.ceil(3.0 * sigma))
+    offsets = np.arange(-half, half + 1)
+    kernel = np.exp(-0.5 * (offsets / sigma) ** 2)
+    kernel /= kernel.sum()
+    n = values.size
+    idx = (np.arange(n)[:, None] + offsets[None, :]) % n
+    return values[idx] @ kernel
 
 
 def speed_profile(nlp: CollocationNLP, params: np.ndarray) -> np.ndarray:
@@ -61,8 +80,89 @@ def speed_profile(nlp: CollocationNLP, params: np.ndarray) -> np.ndarray:
     return v
 
 
+def _steady_state_solver(model):
+    """Vectorisable Newton residual of the quasi-steady state on the reference line.
+
+    Unknowns z = (F_long / F_drive_max, beta, delta / delta_max[, gamma_y / scale]);
+    parameters q = (v, kappa, dv/ds, domega/ds, mu_ref (4)).  With n = xi = 0 and
+    dxi/ds = 0 the yaw rate is omega = kappa*v*cos(beta); the residuals are the
+    speed, side-slip and yaw-rate equations against the wanted derivatives along s
+    (and the load-transfer equality), so the guess nearly satisfies the dynamics.
+    """
+    veh = model.vehicle
+    transfer = "gamma_y" in model.controls
+    nz = 4 if transfer else 3
+    z = ca.SX.sym("z", nz)
+    q = ca.SX.sym("q", 8)
+    v, kappa, dvds, domds, mu_ref = q[0], q[1], q[2], q[3], q[4:8]
+    f_long = z[0] * veh.drive_force_max_n
+    beta = z[1]
+    delta = z[2] * veh.delta_max_rad
+    omega = kappa * v * ca.cos(beta)
+    x = ca.vertcat(0.0, 0.0, v, beta, omega)
+    f_drive = ca.fmax(f_long, 0.0)
+    f_brake = ca.fmin(f_long, 0.0)
+    i_g = model.controls.index("gamma_y") if transfer else -1
+    values = {
+        "delta": delta,
+        "f_drive": f_drive,
+        "f_brake": f_brake,
+        "f_drive_rl": 0.5 * f_drive,
+        "f_drive_rr": 0.5 * f_drive,
+        "gamma_y": z[3] * model.u_scale[i_g] if transfer else 0.0,
+    }
+    u = ca.vertcat(*[values[c] for c in model.controls])
+    dxds, _ = model.dynamics(x, u, kappa, mu_ref)
+    res = [
+        (dxds[2] - dvds) * 10.0 / veh.v_max_mps * 100.0,
+        dxds[3] * 10.0,
+        (dxds[4] - domds) * 10.0,
+    ]
+    if transfer:
+        h = model.path(x, u, ca.DM.ones(4), mu_ref)
+        res.append(h[model.path_rows.names.index("load_transfer")])
+    r = ca.vertcat(*res)
+    fun = ca.Function("steady", [z, q], [r, ca.jacobian(r, z), u, omega])
+    return fun, nz
+
+
+def _steady_states(model, v, kappa, dvds, domds, mu_ref):
+    """Newton on the quasi-steady residuals at every grid point (vectorised)."""
+    veh = model.vehicle
+    fun, nz = _steady_state_solver(model)
+    n = v.size
+    fmap = fun.map(n)
+    q = np.vstack([v, kappa, dvds, domds, mu_ref.T])
+    z = np.zeros((nz, n))
+    z[2] = np.clip(kappa * veh.wheelbase_m / veh.delta_max_rad, -0.9, 0.9)
+    step_max = np.array([0.2, 0.05, 0.1, 0.2][:nz])[:, None]
+    for _ in range(30):
+        r, J, _, _ = fmap(z, q)
+        r = np.asarray(r)
+        J = np.asarray(J).reshape(nz, n, nz).transpose(1, 0, 2)  # (n, nz, nz)
+        try:
+            dz = -np.linalg.solve(J + 1e-9 * np.eye(nz), r.T[:, :, None])[:, :, 0].T
+        except np.linalg.LinAlgError:
+            break
+        dz = np.clip(np.nan_to_num(dz), -step_max, step_max)
+        z = z + dz
+        z[1] = np.clip(z[1], -0.3, 0.3)
+        z[2] = np.clip(z[2], -0.95, 0.95)
+        if np.max(np.abs(dz)) < 1e-10:
+            break
+    _, _, u, omega = fmap(z, q)
+    return np.asarray(u).T, np.asarray(omega).ravel(), z[1]
+
+
 def initial_guess(nlp: CollocationNLP, params: np.ndarray) -> np.ndarray:
     """Scaled variable vector (N*n_blk,) of a quasi-steady lap on the reference line.
+
+    The speed follows :func:`speed_profile`; at every grid point the side slip, the
+    steering angle, the longitudinal force (and Gamma_y) solve the speed, side-slip
+    and yaw-rate equations of the model for the profile's acceleration and the yaw
+    rate of the reference line (Newton, vectorised over the lap).  Forces are then
+    clipped to their bounds and the actuator rate limits enforced by forward and
+    backward passes, so the guess starts close to feasible.
 
     Args:
         nlp: the NLP.
@@ -70,28 +170,39 @@ def initial_guess(nlp: CollocationNLP, params: np.ndarray) -> np.ndarray:
     """
     model = nlp.model
     veh = model.vehicle
-    m, g = veh.mass_kg, veh.environment.g_mps2
-    q_air = 0.5 * veh.environment.rho_air_kgpm3 * veh.frontal_area_m2
-    kappa = params[:, 0]
-    v = speed_profile(nlp, params)
+    ds = nlp.ds_m
+    kappa = _smoothed(params[:, 0], KAPPA_SMOOTHING_M / ds)
+    mu_ref = params[:, 4:8]
+    smooth = params.copy()
+    smooth[:, 0] = kappa
+    v = speed_profile(nlp, smooth)
     v_next = np.roll(v, -1)
-    a_x = (v_next**2 - v**2) / (2.0 * nlp.ds_m)
-    f_long = m * a_x + q_air * veh.c_drag * v**2 + veh.c_roll * m * g
-    f_drive = np.clip(f_long, 0.0, min(veh.drive_force_max_n, 1e12))
-    f_drive = np.minimum(f_drive, veh.power_max_w / v)
-    f_brake = np.clip(f_long, -veh.brake_force_max_n, 0.0)
-    tw_mean = 0.5 * (veh.track_width_front_m + veh.track_width_rear_m)
-    gamma = veh.h_cog_m / tw_mean * m * v**2 * kappa
-    delta = np.clip(kappa * veh.wheelbase_m, -0.9 * veh.delta_max_rad, 0.9 * veh.delta_max_rad)
-    values = {
-        "delta": delta,
-        "f_drive": f_drive,
-        "f_brake": f_brake,
-        "f_drive_rl": 0.5 * f_drive,
-        "f_drive_rr": 0.5 * f_drive,
-        "gamma_y": gamma,
-    }
-    u = np.column_stack([values[c] for c in model.controls])
+    dvds = (v_next - v) / ds
+    omega0 = v * kappa
+    domds = (np.roll(omega0, -1) - omega0) / ds
+    u, omega, beta = _steady_states(model, v, kappa, dvds, domds, mu_ref)
+    u = np.clip(u, model.u_lower, model.u_upper)
+    ctrl = {c: i for i, c in enumerate(model.controls)}
+    for name in ("f_drive", "f_drive_rl", "f_drive_rr"):
+        if name in ctrl:
+            share = 1.0 if name == "f_drive" else 0.5
+            u[:, ctrl[name]] = np.minimum(u[:, ctrl[name]], share * veh.power_max_w / v)
+    # actuator rate limits: |u_k+1 - u_k| within the rate times dt_k, around the lap
+    dt = ds / v
+    for i in range(model.nu):
+        lo, hi = model.rate_lower[i], model.rate_upper[i]
+        if not (np.isfinite(lo) or np.isfinite(hi)):
+            continue
+        col = u[:, i].copy()
+        n = col.size
+        for _ in range(3):
+            for k in range(n):  # forward: limit the rise (and fall) from k to k+1
+                k1 = (k + 1) % n
+                col[k1] = min(max(col[k1], col[k] + lo * dt[k]), col[k] + hi * dt[k])
+            for k in range(n - 1, -1, -1):  # backward: start rising/falling earlier
+                k1 = (k + 1) % n
+                col[k] = min(max(col[k], col[k1] - hi * dt[k]), col[k1] - lo * dt[k])
+        u[:, i] = np.clip(col, model.u_lower[i], model.u_upper[i])
     n_mid = np.clip(0.0, nlp.n_lo_m, nlp.n_hi_m)
-    x = np.column_stack([n_mid, np.zeros_like(v), v, np.zeros_like(v), v * kappa])
+    x = np.column_stack([n_mid, np.zeros_like(v), v, beta, omega])
     return np.clip(nlp.pack(x, u), nlp.lbw, nlp.ubw)
