@@ -36,7 +36,196 @@ def _build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_track_parser(sub)
+    _add_plan_parser(sub)
     return parser
+
+
+def _add_problem_arguments(p: argparse.ArgumentParser) -> None:
+    """Options shared by ``plan`` and ``replan``: vehicle, model, grid and solver."""
+    from seqlap.model import MODELS, TYRE_MODELS
+    from seqlap.planner import DEFAULT_QP, DEFAULT_SOLVER, QP_BACKENDS, SOLVERS
+
+    p.add_argument(
+        "--vehicle",
+        default="devbot",
+        metavar="devbot|tum_racecar|FILE.toml",
+        help="vehicle preset or TOML file (default devbot)",
+    )
+    p.add_argument("--model", default="double_track", choices=list(MODELS), help="vehicle model")
+    p.add_argument("--tyres", default="extended", choices=list(TYRE_MODELS), help="tyre model")
+    p.add_argument("--ds", type=float, default=None, help="grid step in metres (default 3.0)")
+    p.add_argument("--solver", default=DEFAULT_SOLVER, choices=list(SOLVERS), help="NLP solver")
+    p.add_argument(
+        "--qp", default=DEFAULT_QP, choices=list(QP_BACKENDS), help="QP back end of the SQP"
+    )
+    p.add_argument("--summary", metavar="PATH|-", help="write the JSON summary here")
+    p.add_argument(
+        "--out",
+        metavar="FILE.csv",
+        help="race trajectory in TUM's format (s_m; x_m; y_m; psi_rad; kappa_radpm; vx_mps; "
+        "ax_mps2)",
+    )
+    p.add_argument(
+        "--out-ds",
+        type=float,
+        default=2.0,
+        metavar="M",
+        help="spacing of --out along the driven line, at most this (default 2.0 m)",
+    )
+    p.add_argument(
+        "--out-full",
+        metavar="FILE.csv|FILE.npz",
+        help="every state, control and force over s and t",
+    )
+    p.add_argument("--plot", metavar="FILE.png", help="figure of the plan")
+    loud = p.add_mutually_exclusive_group()
+    loud.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    loud.add_argument("--verbose", action="store_true", help="full iteration log on stderr")
+
+
+def _add_plan_parser(sub: Any) -> None:
+    p = sub.add_parser("plan", help="plan the time-optimal lap")
+    p.add_argument(
+        "track",
+        nargs="?",
+        help="track CSV (x_m,y_m,w_tr_right_m,w_tr_left_m); default: the built-in example",
+    )
+    fric = p.add_mutually_exclusive_group()
+    fric.add_argument("--mu", type=float, default=None, help="constant friction coefficient")
+    fric.add_argument(
+        "--friction",
+        nargs="+",
+        metavar="FILE",
+        help="friction map: TPAMAP.csv TPADATA.json, or MAP.csv (x_m,y_m,mu)",
+    )
+    _add_problem_arguments(p)
+    p.set_defaults(func=_cmd_plan)
+
+
+def _load_track(path: str | None, ds: float | None, vehicle: Any):
+    """The track of a ``plan`` call: the CSV, or the built-in example."""
+    from seqlap.track import Track
+
+    if ds is not None and not ds > 0:
+        raise InputError(f"--ds {ds}: the grid step must be a positive number of metres")
+    if ds is None and vehicle.discretisation is not None:
+        ds = vehicle.discretisation.ds_m
+    ds_m = 3.0 if ds is None else float(ds)
+    if path is None:
+        return Track.example(ds_m=ds_m)
+    smoothing = vehicle.discretisation.smoothing if vehicle.discretisation is not None else None
+    return Track.from_csv(path, ds_m=ds_m, smoothing=smoothing)
+
+
+def _friction_argument(args: argparse.Namespace):
+    from seqlap.friction import FrictionMap, load_friction_files
+
+    if args.friction is not None:
+        return load_friction_files(list(args.friction))
+    mu = 1.0 if args.mu is None else args.mu
+    if not (mu >= 0.0 and mu < float("inf")):
+        raise InputError(f"--mu {mu}: the friction coefficient must be a finite number >= 0")
+    return FrictionMap.constant(mu)
+
+
+def _progress(args: argparse.Namespace):
+    """Callback printing SQP iterations on stderr (None when --quiet)."""
+    if args.quiet:
+        return None
+
+    def show(record: dict[str, Any]) -> None:
+        line = (
+            f"{record['iter']:4d}  f {record['objective']:.6f}  inf_pr {record['inf_pr']:.1e}  "
+            f"inf_du {record['inf_du']:.1e}  compl {record['compl']:.1e}"
+        )
+        if args.verbose:
+            line += (
+                f"  |d| {record['step']:.1e}  radius {record['radius']:.1e}  "
+                f"ratio {record['ratio']:+.2f}  qp {record['qp_iter']} it "
+                f"{1e3 * record['qp_time_s']:.0f} ms {record['qp_status']} {record['note']}"
+            )
+        print(line, file=sys.stderr, flush=True)
+
+    return show
+
+
+def _make_planner(args: argparse.Namespace, track_path: str | None, friction: Any):
+    from seqlap.planner import Planner
+    from seqlap.vehicle import load_vehicle
+
+    vehicle = load_vehicle(args.vehicle)
+    track = _load_track(track_path, args.ds, vehicle)
+    if args.solver == "sqp":
+        options: dict[str, Any] = {"callback": _progress(args)}
+    else:
+        options = {"print_level": 5 if args.verbose else 0}
+    if not args.quiet:
+        print(
+            f"seqlap: {track.name} ({track.length_m:.0f} m, {track.n_points} intervals), "
+            f"{vehicle.name}, {args.model}, solver {args.solver}"
+            + (f"/{args.qp}" if args.solver == "sqp" else ""),
+            file=sys.stderr,
+        )
+    return Planner(
+        track,
+        vehicle,
+        friction,
+        model=args.model,
+        solver=args.solver,
+        qp=args.qp,
+        tyres=args.tyres,
+        solver_options=options,
+    )
+
+
+def _finish(summary: dict[str, Any], args: argparse.Namespace, statuses: list[str]) -> int:
+    """Write the summary; exit code 0 only if every solve is optimal or acceptable."""
+    write_summary(summary, args.summary)
+    bad = [s for s in statuses if s not in ("optimal", "acceptable")]
+    if bad:
+        print(f"seqlap {args.command}: solver status {bad[0]}: no optimal plan", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    friction = _friction_argument(args)
+    planner = _make_planner(args, args.track, friction)
+    sol = planner.solve()
+    summary = sol.summary()
+    if not args.quiet:
+        print(
+            f"seqlap: {sol.status}, lap time {sol.lap_time_s:.3f} s, {sol.iterations} iterations, "
+            f"solve {sol.solve_time_s:.1f} s, build {sol.build_time_s:.1f} s",
+            file=sys.stderr,
+        )
+    _write_outputs(args, planner, sol)
+    return _finish(summary, args, [sol.status])
+
+
+def _write_outputs(args: argparse.Namespace, planner: Any, sol: Any, before: Any = None) -> None:
+    """The files asked for with --out, --out-full and --plot."""
+    if args.out is not None:
+        from seqlap.output import write_trajectory_csv
+
+        write_trajectory_csv(sol, args.out, ds_m=args.out_ds)
+    if args.out_full is not None:
+        from seqlap.output import write_full
+
+        write_full(sol, args.out_full)
+    if args.plot is not None:
+        from seqlap import plotting
+
+        try:
+            if before is None:
+                plotting.plot_solution(sol, planner.track, args.plot, friction=planner.friction)
+            else:
+                plotting.plot_replan(
+                    before[0], sol, planner.track, args.plot,
+                    friction_before=before[1], friction_after=planner.friction,
+                )  # fmt: skip
+        except OSError as exc:
+            raise InputError(f"--plot {args.plot}: cannot write the figure ({exc})") from None
 
 
 def _add_track_parser(sub: Any) -> None:

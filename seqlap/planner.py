@@ -31,7 +31,11 @@ from seqlap.solution import Solution, make_solution
 from seqlap.track import Track
 from seqlap.vehicle import Vehicle, load_vehicle
 
+#: NLP solvers by name: the SQP of :mod:`seqlap.sqp` and the IPOPT reference.
 SOLVERS = ("sqp", "ipopt")
+#: QP back ends of the SQP by name.
+QP_BACKENDS = ("osqp", "clarabel", "cvxpy")
+DEFAULT_SOLVER = "ipopt"
 DEFAULT_QP = "clarabel"
 
 
@@ -73,7 +77,7 @@ class Planner:
         *,
         model: str = "double_track",
         ds: float | None = None,
-        solver: str = "sqp",
+        solver: str = DEFAULT_SOLVER,
         qp: str = DEFAULT_QP,
         tyres: str = "extended",
         basis: FrictionBasis | None = None,

@@ -27,7 +27,15 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from seqlap.collocation import CollocationNLP
+from seqlap.collocation import DEGREE, CollocationNLP
+from seqlap.errors import InputError
+
+#: Ways to make the reduced Hessian blocks positive definite (see :class:`Linearizer`).
+CONVEXIFICATIONS = ("riccati", "clip")
+#: A row counts as active for the curvature term when |lam| and its distance to the
+#: bound (scaled units) are beyond / within these.
+ACTIVE_LAM = 1e-7
+ACTIVE_GAP = 1e-3
 
 
 @dataclass(frozen=True)
@@ -56,11 +64,15 @@ def stage_functions(nlp: CollocationNLP, parallel: bool = True) -> StageFunction
     lam = ca.SX.sym("lam", nlp.n_g_stage)
     dt, g = st(y, xn, un, p)
     jac = ca.Function(
-        "stage_jac", [y, xn, un, p], [dt, g, ca.gradient(dt, y), ca.vec(ca.densify(ca.jacobian(g, y)))]
+        "stage_jac",
+        [y, xn, un, p],
+        [dt, g, ca.gradient(dt, y), ca.vec(ca.densify(ca.jacobian(g, y)))],
     )
     lag = dt + ca.dot(lam, g)
     hess = ca.Function("stage_hess", [y, p, lam], [ca.vec(ca.densify(ca.hessian(lag, y)[0]))])
-    j_next_fn = ca.Function("stage_jnext", [y, xn, un, p], [ca.densify(ca.jacobian(g, ca.vertcat(xn, un)))])
+    j_next_fn = ca.Function(
+        "stage_jnext", [y, xn, un, p], [ca.densify(ca.jacobian(g, ca.vertcat(xn, un)))]
+    )
     j_next = np.asarray(j_next_fn(np.zeros(nb), np.zeros(nx), np.zeros(nu), np.zeros(nlp.n_p)))
     n = nlp.n_intervals
     how, workers = ("thread", 2) if parallel else ("serial", 1)
@@ -106,16 +118,39 @@ class Linearisation:
 class Linearizer:
     """Evaluates and condenses the NLP's linearisation (fixed structure)."""
 
-    def __init__(self, nlp: CollocationNLP, min_eig: float = 1e-6, parallel: bool = True):
+    def __init__(
+        self,
+        nlp: CollocationNLP,
+        min_eig: float = 1e-6,
+        parallel: bool = True,
+        convexify: str = "clip",
+    ):
+        if convexify not in CONVEXIFICATIONS:
+            raise InputError(
+                f"unknown convexification {convexify!r}: choose one of "
+                f"{', '.join(CONVEXIFICATIONS)}"
+            )
         self.nlp = nlp
         self.fns = stage_functions(nlp, parallel=parallel)
         self.min_eig = float(min_eig)
+        self.convexify = convexify
         nb = nlp.n_blk
         self.loc_v = nlp.local_vars
         self.a_v = np.setdiff1d(np.arange(nb), self.loc_v)
         self.loc_r = nlp.local_rows
         self.oth_r = np.setdiff1d(np.arange(nlp.n_g_stage), self.loc_r)
         self.na = self.a_v.size
+        # other rows that involve one interval only (no next-interval term)
+        self.local_o = ~np.any(self.fns.j_next[self.oth_r] != 0.0, axis=1)
+        self.lo_o = nlp.lbg[: nlp.n_g_stage][self.oth_r]
+        self.hi_o = nlp.ubg[: nlp.n_g_stage][self.oth_r]
+        # continuity rows among the other rows, and X_k at the head of a_k
+        cont = np.arange(DEGREE * nlp.nx, DEGREE * nlp.nx + nlp.nx)
+        self.cont_o = np.searchsorted(self.oth_r, cont)
+        if not np.array_equal(self.oth_r[self.cont_o], cont) or not np.array_equal(
+            self.a_v[: nlp.nx], np.arange(nlp.nx)
+        ):
+            raise AssertionError("continuity rows / states not where the layout puts them")
         self.nl = self.loc_v.size
         self.n_o = self.oth_r.size
         # position of U_k+1 / X_k+1 in the reduced next block: j_next columns (xn, un)
@@ -127,9 +162,17 @@ class Linearizer:
         if np.any(self.fns.j_next[self.loc_r]):
             raise AssertionError("local rows must not depend on the next interval")
 
-    def evaluate(self, w: np.ndarray, P: np.ndarray, lam_other: np.ndarray) -> Linearisation:
+    def evaluate(
+        self, w: np.ndarray, P: np.ndarray, lam_other: np.ndarray, active_rho: float = 0.0
+    ) -> Linearisation:
         """Linearise at scaled ``w`` with stage parameters ``P`` (N, n_p) and the
-        current multipliers of the other rows ``lam_other`` (N, n_o)."""
+        current multipliers of the other rows ``lam_other`` (N, n_o).
+
+        ``active_rho`` > 0 adds 0.5*rho*|J_A d + r_A|^2 to the quadratic model for the
+        rows the multipliers mark active (one-interval rows with lam != 0) and for
+        the variables at a bound: zero on the active set's linearisation, so the QP
+        keeps its solution, but the curvature the constraints pin down is no longer
+        seen as negative and clipped away (see :func:`_augment_active`)."""
         nlp = self.nlp
         n, nb, ngs = nlp.n_intervals, nlp.n_blk, nlp.n_g_stage
         nx, nu = nlp.nx, nlp.nu
@@ -176,13 +219,24 @@ class Linearizer:
         Hred = Haa + HalE + HalE.transpose(0, 2, 1) + E.transpose(0, 2, 1) @ Hll @ E
         Hred = 0.5 * (Hred + Hred.transpose(0, 2, 1))
         q = gdt[:, av] + np.einsum("kl,kla->ka", gdt[:, lv], E)
-        q += np.einsum("kal,kl->ka", Hal, e) + np.einsum("kla,kl->ka", E, np.einsum("klm,km->kl", Hll, e))
-        evals, evecs = np.linalg.eigh(Hred)
-        n_neg = int(np.sum(evals < 0.0))
-        evals = np.maximum(evals, self.min_eig)
-        Hcvx = (evecs * evals[:, None, :]) @ evecs.transpose(0, 2, 1)
+        q += np.einsum("kal,kl->ka", Hal, e) + np.einsum(
+            "kla,kl->ka", E, np.einsum("klm,km->kl", Hll, e)
+        )
         J_o = Joa + Joc @ E
         g_o = g[:, orr] + np.einsum("kol,kl->ko", Joc, e)
+        if active_rho > 0.0:
+            Yw = Y[:, av]
+            _augment_active(
+                Hred, q, J_o, g_o, lam_other, self.local_o, self.lo_o, self.hi_o,
+                Yw, nlp.lbw.reshape(n, nb)[:, av], nlp.ubw.reshape(n, nb)[:, av], active_rho,
+            )  # fmt: skip
+        if self.convexify == "riccati":
+            Hcvx, q_shift, n_neg = _riccati_convexify(
+                Hred, J_o[:, self.cont_o], g_o[:, self.cont_o], nx, self.min_eig
+            )
+            q = q + q_shift
+        else:
+            Hcvx, n_neg = _clip_eigenvalues(Hred, self.min_eig)
         t4 = time.perf_counter()
         return Linearisation(
             dt=dt,
@@ -198,5 +252,109 @@ class Linearizer:
             J_full=J,
             lam_local=lam_local,
             n_negative=n_neg,
-            timings={"jacobian": t1 - t0, "local": t2 - t1, "hessian": t3 - t2, "condense": t4 - t3},
+            timings={
+                "jacobian": t1 - t0,
+                "local": t2 - t1,
+                "hessian": t3 - t2,
+                "condense": t4 - t3,
+            },
         )
+
+
+def _clip_eigenvalues(H: np.ndarray, min_eig: float) -> tuple[np.ndarray, int]:
+    """Blocks (N, n, n) with eigenvalues clipped at ``min_eig``; and the count of
+    negative eigenvalues before clipping."""
+    evals, evecs = np.linalg.eigh(H)
+    n_neg = int(np.sum(evals < 0.0))
+    evals = np.maximum(evals, min_eig)
+    return (evecs * evals[:, None, :]) @ evecs.transpose(0, 2, 1), n_neg
+
+
+def _riccati_convexify(
+    H: np.ndarray, F: np.ndarray, c: np.ndarray, nx: int, min_eig: float
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Convexify block Hessians along the dynamics without changing the QP on them.
+
+    The linearised continuity rows give dX_k+1 = F_k da_k + c_k (F: (N, nx, na), c:
+    (N, nx)), X_k being the first nx entries of a_k.  Going backwards from the last
+    interval (P_N = 0), M_k = H_k + F_k' P_k+1 F_k carries the curvature the future
+    intervals have in the state that interval k hands on; P_k is the Schur complement
+    of M_k on its state part, and the new block is M_k - diag(P_k, 0), which is PSD
+    (rank = number of controls).  On steps that satisfy the dynamics the added
+    terms 0.5 dX_k+1' P_k+1 dX_k+1 - 0.5 dX_k' P_k dX_k telescope to
+    -0.5 dX_0' P_0 dX_0, which is put back on the first block; the linear part of
+    the first term shifts the gradient by F_k' P_k+1 c_k.  So the convex QP has the
+    same solution as the indefinite one whenever that one's Hessian is positive
+    definite on the dynamics (Verschueren et al., 2017, "A sparsity preserving
+    convexification procedure for indefinite quadratic programs arising in direct
+    optimal control").  Only where M_k's control block (or the final P_0) is not
+    positive definite are eigenvalues clipped at ``min_eig``: that is the one place
+    the curvature changes.
+
+    Returns:
+        (N, na, na) PSD blocks, (N, na) gradient shift, number of clipped blocks.
+    """
+    n, na, _ = H.shape
+    out = np.empty_like(H)
+    q_shift = np.zeros((n, na))
+    P_next = np.zeros((nx, nx))
+    n_clipped = 0
+    for k in range(n - 1, -1, -1):
+        Fk = F[k]
+        PF = P_next @ Fk
+        M = H[k] + Fk.T @ PF
+        M = 0.5 * (M + M.T)
+        q_shift[k] = PF.T @ c[k]
+        Muu = M[nx:, nx:]
+        if Muu.size and np.linalg.eigvalsh(Muu)[0] < min_eig:
+            evals, evecs = np.linalg.eigh(M)
+            M = (evecs * np.maximum(evals, min_eig)) @ evecs.T
+            Muu = M[nx:, nx:]
+            n_clipped += 1
+        Mxu = M[:nx, nx:]
+        P_k = M[:nx, :nx] - Mxu @ np.linalg.solve(Muu, Mxu.T) if Muu.size else M[:nx, :nx]
+        P_k = 0.5 * (P_k + P_k.T)
+        out[k] = M
+        out[k, :nx, :nx] -= P_k
+        P_next = P_k
+    evals, evecs = np.linalg.eigh(P_next)
+    if evals[0] < 0.0:
+        n_clipped += 1
+    out[0, :nx, :nx] += (evecs * np.maximum(evals, 0.0)) @ evecs.T
+    return out, q_shift, n_clipped
+
+
+def _augment_active(
+    H: np.ndarray,
+    q: np.ndarray,
+    J: np.ndarray,
+    g: np.ndarray,
+    lam: np.ndarray,
+    one_interval: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    y: np.ndarray,
+    lb: np.ndarray,
+    ub: np.ndarray,
+    rho: float,
+) -> None:
+    """Add rho * (curvature of the active constraints) to H (N, na, na) and q, in place.
+
+    Active rows: inequality rows of one interval (``one_interval`` (n_o,) mask) whose
+    multiplier in ``lam`` (N, n_o) is nonzero, taken at the bound its sign points to;
+    their residual r = g - bound.  Active bounds: variables ``y`` (N, na) within 1e-9
+    of a bound.  The term 0.5*rho*|J_A d + r_A|^2 vanishes wherever the QP keeps
+    those constraints active.
+    """
+    ineq = one_interval & ~(lo == hi)
+    bound = np.where(lam > 0.0, hi[None, :], lo[None, :])
+    finite = np.isfinite(bound)
+    r = g - np.where(finite, bound, 0.0)
+    act = (np.abs(lam) > ACTIVE_LAM) & ineq[None, :] & finite & (np.abs(r) < ACTIVE_GAP)
+    r = np.where(act, r, 0.0)
+    Ja = J * act[:, :, None]
+    H += rho * np.einsum("koa,kob->kab", Ja, Ja)
+    q += rho * np.einsum("koa,ko->ka", Ja, r)
+    at_bound = (np.abs(y - lb) <= 1e-9) | (np.abs(ub - y) <= 1e-9)
+    idx = np.nonzero(at_bound)
+    H[idx[0], idx[1], idx[1]] += rho

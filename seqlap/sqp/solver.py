@@ -50,7 +50,10 @@ class SQPOptions:
             the scaled step).
         eta: smallest ratio of actual to predicted merit reduction that accepts a step.
         penalty_init: initial l1 penalty weight; it grows with the multipliers.
-        min_eig: floor of the mirrored eigenvalues of the reduced Hessian blocks.
+        min_eig: floor of the clipped eigenvalues of the reduced Hessian blocks.
+        convexify: ``riccati`` (curvature moved along the dynamics, exact where the
+            Hessian is positive definite on them) or ``clip`` (each block's
+            eigenvalues clipped on its own); see :mod:`seqlap.sqp.linearise`.
         qp_settings: options passed to the QP back end.
         callback: called with each iteration's log record (a dict).
     """
@@ -70,6 +73,8 @@ class SQPOptions:
     penalty_init: float = 10.0
     penalty_max: float = 1e9
     min_eig: float = 1e-6
+    convexify: str = "clip"
+    active_rho: float = 0.0
     qp_settings: dict[str, Any] = field(default_factory=dict)
     callback: Callable[[dict[str, Any]], None] | None = None
 
@@ -109,7 +114,7 @@ class SQPSolver:
         self.nlp = nlp
         self.options = options or SQPOptions()
         t0 = time.perf_counter()
-        self.lin = Linearizer(nlp, min_eig=self.options.min_eig)
+        self.lin = Linearizer(nlp, min_eig=self.options.min_eig, convexify=self.options.convexify)
         lin = self.lin
         n, na = nlp.n_intervals, lin.na
         # regularisation in reduced variables
@@ -151,7 +156,7 @@ class SQPSolver:
     def _kkt(self, lin, w: np.ndarray, lam_o: np.ndarray) -> dict[str, float]:
         """Primal, dual and complementarity residuals at w (IPOPT-style scaling)."""
         nlp = self.nlp
-        n, nb, ngs = nlp.n_intervals, nlp.n_blk, nlp.n_g_stage
+        n, ngs = nlp.n_intervals, nlp.n_g_stage
         nx, nu = nlp.nx, nlp.nu
         lam = np.zeros((n, ngs))
         lam[:, self.lin.loc_r] = lin.lam_local
@@ -177,7 +182,11 @@ class SQPSolver:
         compl_rows = np.where(
             eq,
             0.0,
-            np.where(lam > 0, lam * np.minimum(np.abs(dist_hi), 1e20), -lam * np.minimum(np.abs(dist_lo), 1e20)),
+            np.where(
+                lam > 0,
+                lam * np.minimum(np.abs(dist_hi), 1e20),
+                -lam * np.minimum(np.abs(dist_lo), 1e20),
+            ),
         )
         # multipliers of the wrong sign for a one-sided row are dual infeasibility
         wrong = np.where(~np.isfinite(hi)[None, :] & (lam > 0), lam, 0.0) + np.where(
@@ -229,7 +238,7 @@ class SQPSolver:
         need_lin = True
         for it in range(opt.max_iter + 1):
             if need_lin:
-                lin = lin_.evaluate(w, P, lam_o)
+                lin = lin_.evaluate(w, P, lam_o, active_rho=opt.active_rho)
                 timings["derivatives"] += lin.timings["jacobian"] + lin.timings["hessian"]
                 timings["condense"] += lin.timings["local"] + lin.timings["condense"]
                 kkt = self._kkt(lin, w, lam_o)
@@ -243,7 +252,9 @@ class SQPSolver:
             if it == opt.max_iter:
                 break
             # ---- QP
-            lam_max = max(np.max(np.abs(lam_o), initial=0.0), np.max(np.abs(lin.lam_local), initial=0.0))
+            lam_max = max(
+                np.max(np.abs(lam_o), initial=0.0), np.max(np.abs(lin.lam_local), initial=0.0)
+            )
             nu_pen = min(max(nu_pen, 2.0 * lam_max + 1.0), opt.penalty_max)
             wa = w[self.a_idx]
             lb = np.maximum(nlp.lbw[self.a_idx] - wa, -radius)
@@ -284,7 +295,9 @@ class SQPSolver:
             note = ""
             if ratio < opt.eta and np.isfinite(phi_t):
                 # second-order correction: the rows at the trial point, same model
-                g_soc = lin.g_o + (g_t[:, lin_.oth_r] - (lin.g_o + np.einsum("koa,ka->ko", lin.J_o, dm)))
+                g_soc = lin.g_o + (
+                    g_t[:, lin_.oth_r] - (lin.g_o + np.einsum("koa,ka->ko", lin.J_o, dm))
+                )
                 g_soc -= _next_term(lin_.J_next_o, lin_.next_cols_in_a, dm)
                 qp2 = self.structure.build(lin.H, q, lin.J_o, g_soc, lb, ub, nu_pen)
                 res2 = self.backend.solve(qp2, res.z, res.y)
