@@ -92,10 +92,12 @@ class QPStructure:
 
         # ---- A: stage Jacobian blocks (variable), next-block couplings and slacks (constant)
         k = np.arange(n)
-        row_k = (k[:, None] * n_o + np.arange(n_o)[None, :])  # (N, n_o)
+        row_k = k[:, None] * n_o + np.arange(n_o)[None, :]  # (N, n_o)
         # variable entries in J_o order (N, n_o, na)
         r_var = np.repeat(row_k[:, :, None], na, axis=2).ravel()
-        c_var = np.broadcast_to((k[:, None, None] * na + np.arange(na)[None, None, :]), (n, n_o, na)).ravel()
+        c_var = np.broadcast_to(
+            (k[:, None, None] * na + np.arange(na)[None, None, :]), (n, n_o, na)
+        ).ravel()
         # constant next-interval entries
         jr, jc = np.nonzero(J_next)
         r_next = (row_k[:, jr]).ravel()
@@ -114,8 +116,9 @@ class QPStructure:
         rows = np.concatenate([r_var, r_next, r_s])
         cols = np.concatenate([c_var, c_next, c_s])
         n_var = r_var.size
-        self._A, self._A_map, self._A_const = _assembly(rows, cols, (self.m, self.n_z), n_var,
-                                                         np.concatenate([v_next, v_s]))
+        self._A, self._A_map, self._A_const = _assembly(
+            rows, cols, (self.m, self.n_z), n_var, np.concatenate([v_next, v_s])
+        )
 
         # ---- P: block-diagonal reduced Hessians (variable) + Q_aa (constant)
         iu, ju = np.triu_indices(na)

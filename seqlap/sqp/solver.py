@@ -252,10 +252,7 @@ class SQPSolver:
             if it == opt.max_iter:
                 break
             # ---- QP
-            lam_max = max(
-                np.max(np.abs(lam_o), initial=0.0), np.max(np.abs(lin.lam_local), initial=0.0)
-            )
-            nu_pen = min(max(nu_pen, 2.0 * lam_max + 1.0), opt.penalty_max)
+            nu_pen = self._penalty(nu_pen, lam_o, lin.lam_local)
             wa = w[self.a_idx]
             lb = np.maximum(nlp.lbw[self.a_idx] - wa, -radius)
             ub = np.minimum(nlp.ubw[self.a_idx] - wa, radius)
@@ -315,6 +312,7 @@ class SQPSolver:
             timings["merit"] += time.perf_counter() - t_m
             accepted = ratio >= opt.eta and np.isfinite(phi_t)
             record = self._record(it, lin.f, kkt, step_inf, radius, res, ratio, note)
+            record["penalty"] = nu_pen
             record["accepted"] = bool(accepted)
             history.append(record)
             self._emit(record)
@@ -323,7 +321,7 @@ class SQPSolver:
                 lam_o = res.y.reshape(n, lin_.n_o)
                 z_warm, y_warm = res.z, res.y
                 need_lin = True
-                if ratio > 0.75 and step_inf >= 0.99 * radius:
+                if ratio > 0.5 and step_inf >= 0.99 * radius:
                     radius = min(2.0 * radius, opt.radius_max)
                 elif ratio < 0.25:
                     radius = max(0.5 * step_inf, opt.radius_min)
@@ -352,6 +350,20 @@ class SQPSolver:
             history=history,
             timings=timings,
         )
+
+    def _penalty(self, nu: float, lam_o: np.ndarray, lam_local: np.ndarray) -> float:
+        """l1 penalty weight: above twice the largest multiplier, never decreasing.
+
+        Multipliers of rows the last QP left elastic sit at the old weight (a slack's
+        dual is nu - |y| >= 0); they say nothing about the true multiplier and are
+        left out, else the weight would double at every iteration while a row stays
+        unsatisfiable inside the trust region, and the merit would end up measuring
+        feasibility alone.
+        """
+        free = np.abs(lam_o)
+        free = free[free < 0.9 * nu]
+        lam_max = max(np.max(free, initial=0.0), np.max(np.abs(lam_local), initial=0.0))
+        return min(max(nu, 2.0 * lam_max + 1.0), self.options.penalty_max)
 
     def _final_status(self, kkt: dict[str, float], radius: float) -> str:
         opt = self.options
