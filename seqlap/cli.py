@@ -37,6 +37,7 @@ def _build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     _add_track_parser(sub)
     _add_plan_parser(sub)
+    _add_replan_parser(sub)
     return parser
 
 
@@ -100,6 +101,63 @@ def _add_plan_parser(sub: Any) -> None:
     )
     _add_problem_arguments(p)
     p.set_defaults(func=_cmd_plan)
+
+
+def _add_replan_parser(sub: Any) -> None:
+    p = sub.add_parser(
+        "replan", help="plan with a scenario's first friction, apply its update, replan"
+    )
+    p.add_argument("scenario", help="scenario JSON (format: shared/data/scenarios/README.md)")
+    p.add_argument(
+        "--cold",
+        action="store_true",
+        help="solve the updated problem from scratch instead of warm-starting (a check)",
+    )
+    _add_problem_arguments(p)
+    p.set_defaults(func=_cmd_replan, vehicle=None)
+
+
+def _cmd_replan(args: argparse.Namespace) -> int:
+    from seqlap.friction import load_scenario
+
+    scenario = load_scenario(args.scenario)
+    if args.vehicle is None:
+        args.vehicle = scenario.vehicle
+    planner = _make_planner(args, str(scenario.track_path), scenario.friction)
+    first = planner.solve()
+    if not args.quiet:
+        print(
+            f"seqlap: initial plan {first.status}, lap time {first.lap_time_s:.3f} s; "
+            f"applying {len(scenario.update)} friction patch(es)",
+            file=sys.stderr,
+        )
+    friction_before = planner.friction
+    if first.status in ("optimal", "acceptable"):
+        sol = planner.replan(list(scenario.update), cold=args.cold)
+    else:
+        sol = None
+    initial = first.summary()
+    summary: dict[str, Any] = {"scenario": scenario.name, "initial": initial}
+    statuses = [first.status]
+    if sol is not None:
+        replan = sol.summary()
+        # from the update's arrival to the new solution: patching, fitting, solving
+        replan["solve_time_s"] = float(sol.stats["total_time_s"])
+        replan["fit_time_s"] = float(sol.stats["fit_time_s"])
+        replan["optimiser_time_s"] = float(sol.solve_time_s)
+        replan["warm_start"] = not args.cold
+        replan["lap_time_change_s"] = sol.lap_time_s - first.lap_time_s
+        summary["replan"] = replan
+        statuses.append(sol.status)
+        if not args.quiet:
+            print(
+                f"seqlap: replan {sol.status}, lap time {sol.lap_time_s:.3f} s "
+                f"({sol.lap_time_s - first.lap_time_s:+.3f} s), {sol.iterations} iterations, "
+                f"{replan['solve_time_s']:.2f} s from update to solution",
+                file=sys.stderr,
+            )
+        _write_outputs(args, planner, sol, before=(first, friction_before))
+    return _finish(summary, args, statuses)
 
 
 def _load_track(path: str | None, ds: float | None, vehicle: Any):

@@ -1,0 +1,140 @@
+"""``seqlap plan`` and ``seqlap replan`` end to end on the built-in circuit (coarse grid)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from seqlap.cli import main
+from seqlap.output import lap_time_from_file, read_trajectory_csv
+from seqlap.track import _example_points
+
+SUMMARY_KEYS = {
+    "status",
+    "lap_time_s",
+    "solver",
+    "qp",
+    "iterations",
+    "solve_time_s",
+    "build_time_s",
+    "max_violation",
+    "track_length_m",
+    "n_intervals",
+    "model",
+    "vehicle",
+}
+
+
+@pytest.fixture(scope="module")
+def planned(tmp_path_factory) -> tuple[int, dict, Path]:
+    """One IPOPT plan of the example circuit at ds = 10 m, with all output files."""
+    out = tmp_path_factory.mktemp("plan")
+    rc = main(
+        [
+            "plan",
+            "--ds",
+            "10",
+            "--solver",
+            "ipopt",
+            "--quiet",
+            "--summary",
+            str(out / "summary.json"),
+            "--out",
+            str(out / "traj.csv"),
+            "--out-full",
+            str(out / "full.npz"),
+        ]
+    )
+    return rc, json.loads((out / "summary.json").read_text()), out
+
+
+def test_plan_summary(planned) -> None:
+    rc, summary, _ = planned
+    assert rc == 0
+    assert SUMMARY_KEYS <= set(summary)
+    assert summary["status"] == "optimal"
+    assert summary["solver"] == "ipopt" and summary["qp"] is None
+    assert summary["track"] == "example" and summary["vehicle"] == "devbot"
+    # a 1.3 km circuit at 31..43 m/s average: tens of seconds
+    assert 30.0 < summary["lap_time_s"] < 50.0
+    assert summary["max_violation"] <= 1e-6
+    assert summary["n_intervals"] == round(summary["track_length_m"] / summary["ds_m"])
+
+
+def test_plan_trajectory_file(planned) -> None:
+    _, summary, out = planned
+    traj = read_trajectory_csv(out / "traj.csv")
+    assert np.all(np.diff(traj.s_m) > 0)
+    lap = lap_time_from_file(out / "traj.csv")
+    assert abs(lap - summary["lap_time_s"]) <= 1e-3 * summary["lap_time_s"]
+    full = np.load(out / "full.npz")
+    assert {"v_mps", "n_m", "fz_fl_n", "t_s"} <= set(full.files)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["plan", "--mu", "-0.5"], "--mu"),
+        (["plan", "--vehicle", "no_such_car"], "no_such_car"),
+        (["plan", "--ds", "200"], "intervals"),
+        (["plan", "--ds", "-1"], "--ds"),
+        (["plan", "does_not_exist.csv"], "does_not_exist.csv"),
+        (["replan", "no_scenario.json"], "no_scenario.json"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(argv, message, capsys) -> None:
+    assert main([*argv, "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert message in err and "Traceback" not in err
+
+
+def test_bad_choice_is_refused_by_the_parser(capsys) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["plan", "--model", "tricycle"])
+    assert exc.value.code == 2
+    assert "tricycle" in capsys.readouterr().err
+
+
+def test_replan_scenario(tmp_path: Path) -> None:
+    x, y, w_right, w_left = _example_points()
+    track = tmp_path / "example.csv"
+    rows = np.column_stack([x, y, w_right, w_left])
+    np.savetxt(track, rows, delimiter=",", header="x_m,y_m,w_tr_right_m,w_tr_left_m")
+    k = len(x) // 3
+    scenario = {
+        "name": "example_wet_patch",
+        "track": "example.csv",
+        "vehicle": "devbot",
+        "friction": {"constant": 1.0},
+        "update": [{"circle": [float(x[k]), float(y[k]), 25.0], "mu": 0.6}],
+    }
+    path = tmp_path / "scenario.json"
+    path.write_text(json.dumps(scenario))
+    summary_path = tmp_path / "replan.json"
+    rc = main(
+        [
+            "replan",
+            str(path),
+            "--ds",
+            "10",
+            "--solver",
+            "ipopt",
+            "--quiet",
+            "--summary",
+            str(summary_path),
+        ]
+    )
+    assert rc == 0
+    summary = json.loads(summary_path.read_text())
+    assert summary["scenario"] == "example_wet_patch"
+    first, second = summary["initial"], summary["replan"]
+    assert SUMMARY_KEYS <= set(first) and SUMMARY_KEYS <= set(second)
+    assert first["status"] == second["status"] == "optimal"
+    # less grip on part of the lap can only cost time
+    assert second["lap_time_s"] > first["lap_time_s"]
+    # the replan's time counts the refit as well as the solve
+    assert second["solve_time_s"] >= second["optimiser_time_s"] + second["fit_time_s"] - 1e-9
