@@ -1,0 +1,271 @@
+"""SQP against IPOPT on the same collocation NLP: cold solves and replans.
+
+One table, printed and written as Markdown and CSV (``benchmarks/results/``), plus a
+bar figure of the times.  Cases:
+
+- Berlin cold solves, mu = 1 and ``varmue09-11``: rows ``sqp-osqp``,
+  ``sqp-clarabel``, ``sqp-cvxpy`` (from the initial guess), ``ipopt`` (cold);
+- every scenario in ``../shared/data/scenarios``: the first plan is IPOPT's cold
+  solve on the scenario's first friction; then the update arrives and each solver
+  replans from that same primal-dual point (``sqp-*`` warm, ``ipopt-warm`` with
+  IPOPT's warm-start options and a small initial barrier parameter), and ``ipopt``
+  solves the updated problem cold, the reference for the lap-time difference.
+
+Times are medians of ``--repeats`` runs (default 3) of the same solve, measured
+back to back in one process; a replan's time runs from the update's arrival to
+the solution (patching the map, refitting the per-wheel friction, solving).  The
+ratio column is the row's time over warm IPOPT's on the same case.
+
+``--quick`` runs the built-in example circuit at ds = 10 m with one repeat, in
+about two minutes: a smoke test of the whole pipeline, not the benchmark.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import statistics
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from reference.ipopt import IpoptSolver
+from seqlap.collocation import build_nlp
+from seqlap.friction import (
+    CirclePatch,
+    FrictionBasis,
+    FrictionMap,
+    fit_wheel_friction,
+    load_friction_files,
+    load_scenario,
+)
+from seqlap.guess import initial_guess
+from seqlap.model import build_model
+from seqlap.sqp.solver import SQPOptions, SQPSolver
+from seqlap.track import Track
+from seqlap.vehicle import load_vehicle
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data"
+RESULTS = ROOT / "benchmarks" / "results"
+SQP_BACKENDS = ("osqp", "clarabel", "cvxpy")
+
+
+@dataclass
+class Row:
+    case: str
+    solver: str
+    status: str
+    lap_time_s: float
+    iterations: int
+    time_s: float
+    diff_s: float = float("nan")
+    ratio: float = float("nan")
+
+
+class Problem:
+    """One NLP (track, vehicle, ds) with its solvers, built once."""
+
+    def __init__(self, track: Track, vehicle: str, backends: tuple[str, ...], sqp_iter: int):
+        self.track = track
+        self.vehicle = load_vehicle(vehicle)
+        self.basis = FrictionBasis()
+        model = build_model(self.vehicle, "double_track", "extended")
+        self.nlp = build_nlp(track, model, self.basis.kind, self.basis.n_coeffs)
+        self.ipopt = IpoptSolver(self.nlp)
+        self.sqp = {
+            name: SQPSolver(self.nlp, SQPOptions(qp=name, max_iter=sqp_iter)) for name in backends
+        }
+
+    def params(self, friction: FrictionMap) -> np.ndarray:
+        fit = fit_wheel_friction(
+            self.track,
+            self.vehicle,
+            friction,
+            self.basis,
+            n_lo_m=self.nlp.n_lo_m,
+            n_hi_m=self.nlp.n_hi_m,
+        )
+        return self.nlp.parameters(fit)
+
+
+def _median_run(fn, repeats: int) -> tuple[Any, float]:
+    times, out = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return out, statistics.median(times)
+
+
+def cold_rows(case: str, prob: Problem, friction: FrictionMap, repeats: int) -> list[Row]:
+    """Cold solves from the initial guess with every solver."""
+    params = prob.params(friction)
+    w0 = initial_guess(prob.nlp, params)
+    rows = []
+    res, t = _median_run(lambda: prob.ipopt.solve(params, w0), repeats)
+    ref = prob.nlp.lap_time(res.w, params)
+    rows.append(Row(case, "ipopt", res.status, ref, res.iterations, t))
+    for name, solver in prob.sqp.items():
+        r, t = _median_run(lambda s=solver: s.solve(params, w0), repeats)
+        lap = prob.nlp.lap_time(r.w, params)
+        rows.append(Row(case, f"sqp-{name}", r.status, lap, r.iterations, t, lap - ref))
+    rows[0].diff_s = 0.0
+    return rows
+
+
+def replan_rows(
+    case: str, prob: Problem, before: FrictionMap, update: tuple, repeats: int
+) -> list[Row]:
+    """First plan by cold IPOPT, then every solver replans after ``update``."""
+    p0 = prob.params(before)
+    first = prob.ipopt.solve(p0, initial_guess(prob.nlp, p0))
+    if first.status not in ("optimal", "acceptable"):
+        return [Row(case, "ipopt (first plan)", first.status, float("nan"), first.iterations, 0)]
+    after = before.patched(update)
+    p1 = prob.params(after)
+    cold = prob.ipopt.solve(p1, initial_guess(prob.nlp, p1))
+    ref = prob.nlp.lap_time(cold.w, p1)
+    rows = [Row(case, "ipopt", cold.status, ref, cold.iterations, cold.solve_time_s, 0.0)]
+
+    def warm_ipopt():
+        params = prob.params(before.patched(update))
+        return prob.ipopt.solve(params, first.w, first.lam_g, first.lam_x)
+
+    res, t = _median_run(warm_ipopt, repeats)
+    lap = prob.nlp.lap_time(res.w, p1)
+    rows.append(Row(case, "ipopt-warm", res.status, lap, res.iterations, t, lap - ref))
+    for name, solver in prob.sqp.items():
+
+        def warm_sqp(s=solver):
+            params = prob.params(before.patched(update))
+            return s.solve(params, first.w, first.lam_g)
+
+        r, t = _median_run(warm_sqp, repeats)
+        lap = prob.nlp.lap_time(r.w, p1)
+        rows.append(Row(case, f"sqp-{name}", r.status, lap, r.iterations, t, lap - ref))
+    return rows
+
+
+def _ratios(rows: list[Row]) -> None:
+    by_case: dict[str, list[Row]] = {}
+    for row in rows:
+        by_case.setdefault(row.case, []).append(row)
+    for case_rows in by_case.values():
+        warm = [r for r in case_rows if r.solver == "ipopt-warm"]
+        base = warm[0] if warm else next(r for r in case_rows if r.solver == "ipopt")
+        for r in case_rows:
+            r.ratio = r.time_s / base.time_s if base.time_s > 0 else float("nan")
+
+
+def write_outputs(rows: list[Row], stem: str, note: str) -> str:
+    """Markdown table (returned and written), CSV and a figure of the times."""
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    head = "| case | solver | status | lap time (s) | vs IPOPT cold (s) | iterations | time (s) | time / IPOPT warm |"
+    lines = [head, "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        lines.append(
+            f"| {r.case} | {r.solver} | {r.status} | {r.lap_time_s:.3f} | {r.diff_s:+.4f} | "
+            f"{r.iterations} | {r.time_s:.2f} | {r.ratio:.2f} |"
+        )
+    table = "\n".join(lines) + "\n\n" + note + "\n"
+    (RESULTS / f"{stem}.md").write_text(table)
+    with open(RESULTS / f"{stem}.csv", "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(
+            ["case", "solver", "status", "lap_time_s", "diff_s", "iterations", "time_s", "ratio"]
+        )
+        for r in rows:
+            writer.writerow(
+                [
+                    r.case,
+                    r.solver,
+                    r.status,
+                    r.lap_time_s,
+                    r.diff_s,
+                    r.iterations,
+                    r.time_s,
+                    r.ratio,
+                ]
+            )
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cases = list(dict.fromkeys(r.case for r in rows))
+    solvers = list(dict.fromkeys(r.solver for r in rows))
+    fig, ax = plt.subplots(figsize=(max(6, 1.8 * len(cases)), 4), layout="constrained")
+    width = 0.8 / max(len(solvers), 1)
+    for j, s in enumerate(solvers):
+        vals = [
+            next((r.time_s for r in rows if r.case == c and r.solver == s), np.nan) for c in cases
+        ]
+        ax.bar(np.arange(len(cases)) + j * width, vals, width, label=s)
+    ax.set_xticks(np.arange(len(cases)) + 0.4 - width / 2, cases, rotation=15)
+    ax.set_yscale("log")
+    ax.set_ylabel("wall time (s, log scale)")
+    ax.set_title("SQP against IPOPT on the same NLP")
+    ax.legend(fontsize=8)
+    fig.savefig(RESULTS / f"{stem}.png", dpi=120)
+    plt.close(fig)
+    return table
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="example circuit, ds 10 m, 1 repeat")
+    parser.add_argument("--ds", type=float, default=3.0, help="grid step (m), default 3")
+    parser.add_argument("--repeats", type=int, default=3, help="runs per timing (median)")
+    parser.add_argument(
+        "--qp", default=",".join(SQP_BACKENDS), help="SQP back ends, comma separated"
+    )
+    parser.add_argument("--sqp-iter", type=int, default=100, help="SQP iteration limit")
+    parser.add_argument("--only", default="cold,scenarios", help="cold and/or scenarios")
+    args = parser.parse_args(argv)
+    backends = tuple(b for b in args.qp.split(",") if b)
+    rows: list[Row] = []
+    if args.quick:
+        track = Track.example(ds_m=10.0)
+        prob = Problem(track, "devbot", backends, args.sqp_iter)
+        rows += cold_rows("example mu=1 (cold)", prob, FrictionMap.constant(1.0), 1)
+        k = track.n_points // 3
+        patch = (CirclePatch(float(track.x_m[k]), float(track.y_m[k]), 25.0, 0.6),)
+        rows += replan_rows("example wet patch", prob, FrictionMap.constant(1.0), patch, 1)
+        stem, what = "compare_quick", "example circuit, ds 10 m, 1 run each"
+    else:
+        if not DATA.is_dir():
+            print(f"compare: {DATA} not found; use --quick", file=sys.stderr)
+            return 2
+        track = Track.from_csv(DATA / "tracks" / "berlin_2018.csv", ds_m=args.ds)
+        prob = Problem(track, "devbot", backends, args.sqp_iter)
+        maps = DATA / "frictionmaps"
+        if "cold" in args.only:
+            rows += cold_rows("berlin mu=1 (cold)", prob, FrictionMap.constant(1.0), args.repeats)
+            varmue = load_friction_files(
+                [maps / "berlin_2018_tpamap.csv", maps / "berlin_2018_varmue09-11_tpadata.json"]
+            )
+            rows += cold_rows("berlin varmue09-11 (cold)", prob, varmue, args.repeats)
+        if "scenarios" in args.only:
+            for path in sorted((DATA / "scenarios").glob("*.json")):
+                sc = load_scenario(path)
+                rows += replan_rows(sc.name, prob, sc.friction, sc.update, args.repeats)
+        stem = "compare"
+        what = f"Berlin, devbot, double track, ds {track.ds_m:.3f} m, median of {args.repeats} runs"
+    _ratios(rows)
+    note = (
+        f"{what}; SQP back ends {', '.join(backends)}. Replans start from the cold IPOPT "
+        "plan of the first friction; 'vs IPOPT cold' compares with IPOPT solving the "
+        "same (updated) problem from scratch. Command: python benchmarks/compare.py"
+        + (" --quick" if args.quick else "")
+    )
+    print(write_outputs(rows, stem, note))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
