@@ -165,7 +165,10 @@ def _ratios(rows: list[Row]) -> None:
 def write_outputs(rows: list[Row], stem: str, note: str) -> str:
     """Markdown table (returned and written), CSV and a figure of the times."""
     RESULTS.mkdir(parents=True, exist_ok=True)
-    head = "| case | solver | status | lap time (s) | vs IPOPT cold (s) | iterations | time (s) | time / IPOPT warm |"
+    head = (
+        "| case | solver | status | lap time (s) | vs IPOPT cold (s) | iterations | time (s) "
+        "| time / IPOPT warm |"
+    )
     lines = [head, "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         lines.append(
