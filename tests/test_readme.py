@@ -1,0 +1,26 @@
+"""The README's library example runs as written."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def test_readme_starts_with_the_two_commands() -> None:
+    lines = README.read_text().splitlines()
+    assert lines[0].strip() == "pip install . && seqlap plan --summary -"
+    assert lines[1].strip() == 'pip install ".[test]" && pytest -q'
+
+
+def test_library_example_runs(capsys) -> None:
+    text = README.read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
+    assert blocks, "README has no python example"
+    namespace: dict = {}
+    exec(compile(blocks[0], str(README), "exec"), namespace)
+    assert namespace["plan"].status == "optimal"
+    assert len(namespace["published"]) == 1
+    out = capsys.readouterr().out
+    assert "from update to plan" in out
