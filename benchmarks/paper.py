@@ -69,12 +69,13 @@ def item1(ds: float, cache: dict) -> None:
     planner, sol = solve(berlin(ds))
     cache["base"] = (planner, sol)
     print(line(sol, "double_track mu=1"))
-    fc = forward_check(planner.nlp, planner._params, sol, planner.track)
-    print(
-        f"forward check: {fc['message']}; lap {fc['lap_time_s']:.3f} s, drift "
-        f"{fc['lap_time_drift_pct']:+.4f} %, max n drift {fc['max_n_drift_m']:.3f} m, "
-        f"max v drift {fc['max_v_drift_mps']:.3f} m/s"
-    )
+    for every, label in ((None, "whole lap from X_0"), (1, "restarted at every s_k")):
+        fc = forward_check(planner.nlp, planner._params, sol, planner.track, restart_every=every)
+        print(
+            f"forward check, {label}: {fc['message']}; lap {fc['lap_time_s']:.3f} s, drift "
+            f"{fc['lap_time_drift_pct']:+.4f} %, max n drift {fc['max_n_drift_m']:.3g} m, "
+            f"max v drift {fc['max_v_drift_mps']:.3g} m/s"
+        )
 
 
 def base(ds: float, cache: dict):

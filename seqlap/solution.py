@@ -322,6 +322,7 @@ def forward_check(
     method: str = "DOP853",
     rtol: float = 1e-9,
     atol: float = 1e-10,
+    restart_every: int | None = None,
 ) -> dict[str, Any]:
     """Drive the optimal controls open loop and compare with the collocation lap.
 
@@ -340,6 +341,13 @@ def forward_check(
         track: the track the NLP was built on.
         method: ``solve_ivp`` method (``DOP853`` or ``Radau``).
         rtol, atol: ``solve_ivp`` tolerances (atol on SI states and seconds).
+        restart_every: None integrates the whole lap from X_0.  A car at the grip
+            limit is open-loop unstable (a small yaw error grows until the car
+            leaves the track), so a whole-lap drift mostly measures that
+            instability; with ``restart_every = m`` the states (not the time) are
+            reset to the collocation states every m intervals, and the drift is
+            that of m-interval pieces (m = 1: the integration error of each
+            interval; the lap time is still the sum of the integrated pieces).
 
     Returns:
         dict with ``success`` (bool), ``message``, ``lap_time_s`` (integrated,
@@ -350,7 +358,7 @@ def forward_check(
         the same for every state), ``closure`` (state name -> integrated end state
         minus X_0), ``s_m`` (N+1,), ``x`` (N+1, 5) integrated states and ``t_s``
         (N+1,) integrated times at s_0 .. s_N (nan after a failure), ``n_fev``,
-        ``elapsed_s``, ``method``.
+        ``elapsed_s``, ``method``, ``restart_every``.
 
     Raises:
         InputError: shapes of ``params``, the primal vector or ``track`` do not fit.
@@ -383,9 +391,13 @@ def forward_check(
     z = np.append(parts["x"][0], 0.0)
     n_fev = 0
     success, message = True, "integrated the whole lap"
+    if restart_every is not None and int(restart_every) < 1:
+        raise InputError(f"restart_every = {restart_every}: give a number of intervals >= 1")
     for k in range(n):
         s0 = float(nlp.s_m[k])
         u_k, mu_k = u[k], mu_ref[k]
+        if restart_every is not None and k % int(restart_every) == 0:
+            z = np.append(parts["x"][k], z[nx])
 
         def rhs(s: float, zz: np.ndarray, u_k=u_k, mu_k=mu_k) -> np.ndarray:
             kappa = float(track.at(s).kappa_radpm)
@@ -430,4 +442,5 @@ def forward_check(
         "n_fev": n_fev,
         "elapsed_s": time.perf_counter() - t_start,
         "method": method,
+        "restart_every": restart_every,
     }
