@@ -133,7 +133,9 @@ def _lateral_force(tyre: Tyre, mu: ca.SX, fz: ca.SX, alpha: ca.SX) -> ca.SX:
     return mu * fz * (1.0 + tyre.eps * fz / tyre.fz0_n) * shape
 
 
-def build_model(vehicle: Vehicle, model: str = "double_track", tyres: str = "extended") -> VehicleModel:
+def build_model(
+    vehicle: Vehicle, model: str = "double_track", tyres: str = "extended"
+) -> VehicleModel:
     """Build the CasADi functions of one vehicle-model variant.
 
     Args:
@@ -268,13 +270,22 @@ def build_model(vehicle: Vehicle, model: str = "double_track", tyres: str = "ext
         add("power_rr", v * f_drive_r / (0.5 * p_max), -np.inf, 1.0)
     else:
         add("power", v * f_drive / p_max, -np.inf, 1.0)
-    add("drive_brake", f_drive * f_brake / (f_dmax * f_bmax), -DRIVE_BRAKE_TOL_N2 / (f_dmax * f_bmax), np.inf)
+    add(
+        "drive_brake",
+        f_drive * f_brake / (f_dmax * f_bmax),
+        -DRIVE_BRAKE_TOL_N2 / (f_dmax * f_bmax),
+        np.inf,
+    )
     gamma_scale = _gamma_scale(veh)
     if transfer:
         gamma_expr = veh.h_cog_m / tw_mean * (fy_r + fx_f * ca.sin(delta) + fy_f * ca.cos(delta))
         add("load_transfer", (uc["gamma_y"] - gamma_expr) / gamma_scale, 0.0, 0.0)
     path = ca.Function(
-        "path", [x, u, mu_wheel, mu_ref], [ca.vertcat(*rows)], ["x", "u", "mu_wheel", "mu_ref"], ["h"]
+        "path",
+        [x, u, mu_wheel, mu_ref],
+        [ca.vertcat(*rows)],
+        ["x", "u", "mu_wheel", "mu_ref"],
+        ["h"],
     )
     path_rows = PathRows(tuple(names), np.array(lower), np.array(upper))
 
