@@ -26,16 +26,25 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from seqlap.collocation import DEGREE, CollocationNLP
 from seqlap.errors import InputError
 
 #: Ways to make the reduced Hessian blocks positive definite (see :class:`Linearizer`).
-CONVEXIFICATIONS = ("riccati", "clip")
-#: A row counts as active for the curvature term when |lam| and its distance to the
-#: bound (scaled units) are beyond / within these.
+CONVEXIFICATIONS = ("augmented", "clip")
+#: An inequality row counts as active for the augmentation when |lam| and its distance
+#: to the bound (scaled units) are beyond / within these; a variable when it is within
+#: ACTIVE_BOUND of a bound.
 ACTIVE_LAM = 1e-7
 ACTIVE_GAP = 1e-3
+ACTIVE_BOUND = 1e-9
+#: Augmentation weights tried in turn (times ``rho``) before falling back to clipping.
+RHO_STEPS = (1.0, 10.0, 100.0, 1000.0)
+#: Diagonal shifts tried in turn for each rho (the first is ``min_eig``): the
+#: drive/brake split is a flat direction whose curvature is about -1e-6.
+SHIFT_STEPS = (1e-4, 1e-2)
 
 
 @dataclass(frozen=True)
@@ -96,6 +105,14 @@ class Linearisation:
         g_o: (N, n_o) other rows plus the first-order effect of the local correction.
         e, E: (N, nl), (N, nl, na): local step dl_k = e_k + E_k da_k.
         lam_local: (N, nl) multipliers of the local rows (from stationarity).
+        n_negative: negative eigenvalues of the reduced blocks (``clip``), or -1 when
+            ``augmented`` fell back to clipping.
+        C: (N, na, na) coupling blocks P[k, k+1] of the augmented Hessian, or None.
+        rho: the augmentation weight used (0 when clipped).
+        J_cc, J_oc: (N, nl, nl), (N, n_o, nl) Jacobians of the local / other rows
+            w.r.t. the local variables (for second-order corrections).
+        H_exact, q_exact: with ``augmented``, the exact reduced blocks and gradient
+            (the model without the augmentation, for the predicted reduction).
         timings: seconds per phase.
     """
 
@@ -113,6 +130,13 @@ class Linearisation:
     lam_local: np.ndarray
     n_negative: int
     timings: dict
+    C: np.ndarray | None = None
+    rho: float = 0.0
+    H_exact: np.ndarray | None = None
+    q_exact: np.ndarray | None = None
+    aug: tuple | None = None
+    J_cc: np.ndarray | None = None
+    J_oc: np.ndarray | None = None
 
 
 class Linearizer:
@@ -123,7 +147,9 @@ class Linearizer:
         nlp: CollocationNLP,
         min_eig: float = 1e-6,
         parallel: bool = True,
-        convexify: str = "clip",
+        convexify: str = "augmented",
+        Q_aa: sp.spmatrix | None = None,
+        rho: float = 100.0,
     ):
         if convexify not in CONVEXIFICATIONS:
             raise InputError(
@@ -134,6 +160,7 @@ class Linearizer:
         self.fns = stage_functions(nlp, parallel=parallel)
         self.min_eig = float(min_eig)
         self.convexify = convexify
+        self.rho = float(rho)
         nb = nlp.n_blk
         self.loc_v = nlp.local_vars
         self.a_v = np.setdiff1d(np.arange(nb), self.loc_v)
@@ -161,18 +188,23 @@ class Linearizer:
         self.J_next_o = self.fns.j_next[self.oth_r][:, keep]  # (n_o, n_next_kept)
         if np.any(self.fns.j_next[self.loc_r]):
             raise AssertionError("local rows must not depend on the next interval")
+        self.eq_o = self.lo_o == self.hi_o
+        # pattern of the reduced Hessian with neighbour coupling, for the PD test
+        n, na = nlp.n_intervals, self.na
+        k = np.arange(n)[:, None, None]
+        ia, ib = np.meshgrid(np.arange(na), np.arange(na), indexing="ij")
+        r_d = (k * na + ia).ravel()
+        c_d = (k * na + ib).ravel()
+        r_c = (k * na + ia).ravel()
+        c_c = (((k + 1) % n) * na + ib).ravel()
+        self._pd_rows = np.concatenate([r_d, r_c, c_c])
+        self._pd_cols = np.concatenate([c_d, c_c, r_c])
+        nd = n * na
+        self._Q_aa = sp.csc_matrix((nd, nd)) if Q_aa is None else sp.csc_matrix(Q_aa)
 
-    def evaluate(
-        self, w: np.ndarray, P: np.ndarray, lam_other: np.ndarray, active_rho: float = 0.0
-    ) -> Linearisation:
+    def evaluate(self, w: np.ndarray, P: np.ndarray, lam_other: np.ndarray) -> Linearisation:
         """Linearise at scaled ``w`` with stage parameters ``P`` (N, n_p) and the
-        current multipliers of the other rows ``lam_other`` (N, n_o).
-
-        ``active_rho`` > 0 adds 0.5*rho*|J_A d + r_A|^2 to the quadratic model for the
-        rows the multipliers mark active (one-interval rows with lam != 0) and for
-        the variables at a bound: zero on the active set's linearisation, so the QP
-        keeps its solution, but the curvature the constraints pin down is no longer
-        seen as negative and clipped away (see :func:`_augment_active`)."""
+        current multipliers of the other rows ``lam_other`` (N, n_o)."""
         nlp = self.nlp
         n, nb, ngs = nlp.n_intervals, nlp.n_blk, nlp.n_g_stage
         nx, nu = nlp.nx, nlp.nu
@@ -224,17 +256,15 @@ class Linearizer:
         )
         J_o = Joa + Joc @ E
         g_o = g[:, orr] + np.einsum("kol,kl->ko", Joc, e)
-        if active_rho > 0.0:
-            Yw = Y[:, av]
-            _augment_active(
-                Hred, q, J_o, g_o, lam_other, self.local_o, self.lo_o, self.hi_o,
-                Yw, nlp.lbw.reshape(n, nb)[:, av], nlp.ubw.reshape(n, nb)[:, av], active_rho,
+        C = None
+        rho_used = 0.0
+        aug = None
+        H_exact, q_exact = Hred, q
+        if self.convexify == "augmented":
+            Hcvx, C, q, rho_used, n_neg, aug = self._augmented(
+                Hred, q, J_o, g_o, lam_other, Y[:, av], nlp.lbw.reshape(n, nb)[:, av],
+                nlp.ubw.reshape(n, nb)[:, av],
             )  # fmt: skip
-        if self.convexify == "riccati":
-            Hcvx, q_shift, n_neg = _riccati_convexify(
-                Hred, J_o[:, self.cont_o], g_o[:, self.cont_o], nx, self.min_eig
-            )
-            q = q + q_shift
         else:
             Hcvx, n_neg = _clip_eigenvalues(Hred, self.min_eig)
         t4 = time.perf_counter()
@@ -252,6 +282,13 @@ class Linearizer:
             J_full=J,
             lam_local=lam_local,
             n_negative=n_neg,
+            C=C,
+            rho=rho_used,
+            H_exact=H_exact if C is not None else None,
+            q_exact=q_exact if C is not None else None,
+            aug=aug if C is not None else None,
+            J_cc=Jcc,
+            J_oc=Joc,
             timings={
                 "jacobian": t1 - t0,
                 "local": t2 - t1,
@@ -259,6 +296,87 @@ class Linearizer:
                 "condense": t4 - t3,
             },
         )
+
+    def _augmented(self, H, q, J_o, g_o, lam, y, lb, ub):
+        """Exact reduced Hessian plus rho * J_A'J_A of the active set (see the module).
+
+        Active: all equality rows (continuity), inequality rows whose multiplier in
+        ``lam`` (N, n_o) is nonzero and that are within ACTIVE_GAP of the bound its
+        sign points to, and the variables ``y`` (N, na) at a bound.  The rows of
+        interval k act on da_k (J_o) and da_k+1 (constant J_next), so J_A'J_A has
+        the blocks (k, k), (k+1, k+1) and the coupling (k, k+1).  The term added to
+        the model is 0.5*rho*|J_A d + r_A|^2 (r_A the residual at the active bound):
+        it vanishes on the active set's linearisation, so with the same active set
+        the QP's step and multipliers are the exact-Hessian SQP's.  rho grows through
+        RHO_STEPS until the whole reduced Hessian (with Q_aa) has a Cholesky-type
+        factorisation; if none has, the blocks are clipped instead.
+
+        Returns:
+            (H (N, na, na), C (N, na, na) or None, q, rho, n_negative (-1 if clipped),
+            (act, Jk, Jn, bound) for :meth:`augmented_gradient`).
+        """
+        lo, hi = self.lo_o[None, :], self.hi_o[None, :]
+        bound = np.where(self.eq_o[None, :], lo, np.where(lam > 0.0, hi, lo))
+        finite = np.isfinite(bound)
+        r = g_o - np.where(finite, bound, 0.0)
+        act = self.eq_o[None, :] | ((np.abs(lam) > ACTIVE_LAM) & finite & (np.abs(r) < ACTIVE_GAP))
+        r = np.where(act, r, 0.0)
+        Jk = J_o * act[:, :, None]
+        Jn = np.zeros_like(J_o)
+        Jn[:, :, self.next_cols_in_a] = self.J_next_o[None, :, :] * act[:, :, None]
+        S = np.einsum("koa,kob->kab", Jk, Jk) + np.roll(
+            np.einsum("koa,kob->kab", Jn, Jn), 1, axis=0
+        )
+        at_b = (np.abs(y - lb) <= ACTIVE_BOUND) | (np.abs(ub - y) <= ACTIVE_BOUND)
+        idx = np.nonzero(at_b)
+        S[idx[0], idx[1], idx[1]] += 1.0
+        Cs = np.einsum("koa,kob->kab", Jk, Jn)
+        s_q = np.einsum("koa,ko->ka", Jk, r) + np.roll(np.einsum("koa,ko->ka", Jn, r), 1, axis=0)
+        eye = np.eye(self.na)
+        for step in RHO_STEPS:
+            rho = self.rho * step
+            C = rho * Cs
+            for shift in (self.min_eig, *SHIFT_STEPS):
+                Hd = H + rho * S + shift * eye
+                if self._positive_definite(Hd, C):
+                    return Hd, C, q + rho * s_q, rho, 0, (act, Jk, Jn, bound)
+        Hc, _ = _clip_eigenvalues(H, self.min_eig)
+        return Hc, None, q, 0.0, -1, None
+
+    def local_correction(self, lin: Linearisation, g_t: np.ndarray) -> np.ndarray:
+        """(N, nl) change of the local step that cancels the local rows' residual at
+        a trial point (rows ``g_t`` (N, n_gs)) to first order: -J_cc^-1 c_loc."""
+        r = g_t[:, self.loc_r] - self.nlp.lbg[: self.nlp.n_g_stage][self.loc_r]
+        return -np.linalg.solve(lin.J_cc, r[:, :, None])[:, :, 0]
+
+    def augmented_gradient(self, lin: Linearisation, g_o: np.ndarray) -> np.ndarray:
+        """(N, na) linear term of ``lin``'s augmented model for other-row values
+        ``g_o`` (N, n_o), e.g. a second-order correction's: the augmentation then
+        vanishes on that QP's linearised active set."""
+        act, Jk, Jn, bound = lin.aug
+        r = np.where(act, g_o - np.where(np.isfinite(bound), bound, 0.0), 0.0)
+        s_q = np.einsum("koa,ko->ka", Jk, r) + np.roll(np.einsum("koa,ko->ka", Jn, r), 1, axis=0)
+        return lin.q_exact + lin.rho * s_q
+
+    def _positive_definite(self, Hd: np.ndarray, C: np.ndarray) -> bool:
+        """Whether blockdiag(Hd) + coupling C (k, k+1) + Q_aa is positive definite:
+        LDL' in the natural (block-banded) order without pivoting, all pivots > 0."""
+        vals = np.concatenate([Hd.ravel(), C.ravel(), C.ravel()])
+        nd = Hd.shape[0] * self.na
+        M = sp.csc_matrix((vals, (self._pd_rows, self._pd_cols)), shape=(nd, nd)) + self._Q_aa
+        try:
+            lu = spla.splu(
+                M.tocsc(),
+                permc_spec="NATURAL",
+                diag_pivot_thresh=0.0,
+                options={"SymmetricMode": True},
+            )
+        except RuntimeError:  # exactly singular
+            return False
+        if not np.array_equal(lu.perm_r, np.arange(nd)):
+            return False
+        piv = lu.U.diagonal()
+        return bool(np.all(piv > 1e-12 * np.max(np.abs(piv))))
 
 
 def _clip_eigenvalues(H: np.ndarray, min_eig: float) -> tuple[np.ndarray, int]:
@@ -268,93 +386,3 @@ def _clip_eigenvalues(H: np.ndarray, min_eig: float) -> tuple[np.ndarray, int]:
     n_neg = int(np.sum(evals < 0.0))
     evals = np.maximum(evals, min_eig)
     return (evecs * evals[:, None, :]) @ evecs.transpose(0, 2, 1), n_neg
-
-
-def _riccati_convexify(
-    H: np.ndarray, F: np.ndarray, c: np.ndarray, nx: int, min_eig: float
-) -> tuple[np.ndarray, np.ndarray, int]:
-    """Convexify block Hessians along the dynamics without changing the QP on them.
-
-    The linearised continuity rows give dX_k+1 = F_k da_k + c_k (F: (N, nx, na), c:
-    (N, nx)), X_k being the first nx entries of a_k.  Going backwards from the last
-    interval (P_N = 0), M_k = H_k + F_k' P_k+1 F_k carries the curvature the future
-    intervals have in the state that interval k hands on; P_k is the Schur complement
-    of M_k on its state part, and the new block is M_k - diag(P_k, 0), which is PSD
-    (rank = number of controls).  On steps that satisfy the dynamics the added
-    terms 0.5 dX_k+1' P_k+1 dX_k+1 - 0.5 dX_k' P_k dX_k telescope to
-    -0.5 dX_0' P_0 dX_0, which is put back on the first block; the linear part of
-    the first term shifts the gradient by F_k' P_k+1 c_k.  So the convex QP has the
-    same solution as the indefinite one whenever that one's Hessian is positive
-    definite on the dynamics (Verschueren et al., 2017, "A sparsity preserving
-    convexification procedure for indefinite quadratic programs arising in direct
-    optimal control").  Only where M_k's control block (or the final P_0) is not
-    positive definite are eigenvalues clipped at ``min_eig``: that is the one place
-    the curvature changes.
-
-    Returns:
-        (N, na, na) PSD blocks, (N, na) gradient shift, number of clipped blocks.
-    """
-    n, na, _ = H.shape
-    out = np.empty_like(H)
-    q_shift = np.zeros((n, na))
-    P_next = np.zeros((nx, nx))
-    n_clipped = 0
-    for k in range(n - 1, -1, -1):
-        Fk = F[k]
-        PF = P_next @ Fk
-        M = H[k] + Fk.T @ PF
-        M = 0.5 * (M + M.T)
-        q_shift[k] = PF.T @ c[k]
-        Muu = M[nx:, nx:]
-        if Muu.size and np.linalg.eigvalsh(Muu)[0] < min_eig:
-            evals, evecs = np.linalg.eigh(M)
-            M = (evecs * np.maximum(evals, min_eig)) @ evecs.T
-            Muu = M[nx:, nx:]
-            n_clipped += 1
-        Mxu = M[:nx, nx:]
-        P_k = M[:nx, :nx] - Mxu @ np.linalg.solve(Muu, Mxu.T) if Muu.size else M[:nx, :nx]
-        P_k = 0.5 * (P_k + P_k.T)
-        out[k] = M
-        out[k, :nx, :nx] -= P_k
-        P_next = P_k
-    evals, evecs = np.linalg.eigh(P_next)
-    if evals[0] < 0.0:
-        n_clipped += 1
-    out[0, :nx, :nx] += (evecs * np.maximum(evals, 0.0)) @ evecs.T
-    return out, q_shift, n_clipped
-
-
-def _augment_active(
-    H: np.ndarray,
-    q: np.ndarray,
-    J: np.ndarray,
-    g: np.ndarray,
-    lam: np.ndarray,
-    one_interval: np.ndarray,
-    lo: np.ndarray,
-    hi: np.ndarray,
-    y: np.ndarray,
-    lb: np.ndarray,
-    ub: np.ndarray,
-    rho: float,
-) -> None:
-    """Add rho * (curvature of the active constraints) to H (N, na, na) and q, in place.
-
-    Active rows: inequality rows of one interval (``one_interval`` (n_o,) mask) whose
-    multiplier in ``lam`` (N, n_o) is nonzero, taken at the bound its sign points to;
-    their residual r = g - bound.  Active bounds: variables ``y`` (N, na) within 1e-9
-    of a bound.  The term 0.5*rho*|J_A d + r_A|^2 vanishes wherever the QP keeps
-    those constraints active.
-    """
-    ineq = one_interval & ~(lo == hi)
-    bound = np.where(lam > 0.0, hi[None, :], lo[None, :])
-    finite = np.isfinite(bound)
-    r = g - np.where(finite, bound, 0.0)
-    act = (np.abs(lam) > ACTIVE_LAM) & ineq[None, :] & finite & (np.abs(r) < ACTIVE_GAP)
-    r = np.where(act, r, 0.0)
-    Ja = J * act[:, :, None]
-    H += rho * np.einsum("koa,kob->kab", Ja, Ja)
-    q += rho * np.einsum("koa,ko->ka", Ja, r)
-    at_bound = (np.abs(y - lb) <= 1e-9) | (np.abs(ub - y) <= 1e-9)
-    idx = np.nonzero(at_bound)
-    H[idx[0], idx[1], idx[1]] += rho

@@ -11,7 +11,9 @@ Each non-local row of interval k involves da_k and, for continuity and rate rows
 da_k+1.  Every equality row has two slacks (s+ - s-), every one-sided row one, so the
 QP is always feasible (Fletcher's Sl1QP).  The sparsity of P and A is fixed when the
 structure is built; each SQP iteration only refills values through precomputed
-assembly maps, so the QP back ends can keep their factorisation patterns.
+assembly maps, so the QP back ends can keep their factorisation patterns.  P is
+block diagonal per interval plus Q_aa, and with ``coupled`` also has the blocks
+between neighbouring intervals (always present in the pattern, zero when unused).
 """
 
 from __future__ import annotations
@@ -55,6 +57,8 @@ class QPStructure:
         J_next: (n_o, m) constant derivative of the rows w.r.t. the next interval's
             reduced variables at columns ``next_cols`` (m,) of da_k+1.
         Q_aa: (N*na, N*na) constant PSD regularisation in reduced variables.
+        coupled: P also holds the full blocks between neighbouring intervals (k, k+1),
+            cyclic, for the augmented Hessian (see :mod:`seqlap.sqp.linearise`).
     """
 
     def __init__(
@@ -67,8 +71,10 @@ class QPStructure:
         J_next: np.ndarray,
         next_cols: np.ndarray,
         Q_aa: sp.csc_matrix,
+        coupled: bool = False,
     ):
         self.n, self.na, self.n_o = n, na, n_o
+        self.coupled = bool(coupled)
         self.n_d = n * na
         lo_stage = np.asarray(lo_stage, float)
         hi_stage = np.asarray(hi_stage, float)
@@ -120,10 +126,21 @@ class QPStructure:
             rows, cols, (self.m, self.n_z), n_var, np.concatenate([v_next, v_s])
         )
 
-        # ---- P: block-diagonal reduced Hessians (variable) + Q_aa (constant)
+        # ---- P: block-diagonal reduced Hessians (variable) [+ coupling blocks (k, k+1),
+        # variable, when ``coupled``] + Q_aa (constant)
         iu, ju = np.triu_indices(na)
         pr = (k[:, None] * na + iu[None, :]).ravel()
         pc = (k[:, None] * na + ju[None, :]).ravel()
+        if self.coupled:
+            # C_k = P[block k, block k+1]: entries (k*na + a, (k+1)*na + b); the wrap
+            # block (N-1, 0) lies below the diagonal and is stored transposed.
+            ia, ib = np.meshgrid(np.arange(na), np.arange(na), indexing="ij")
+            r_c = k[:, None, None] * na + ia[None]
+            c_c = ((k[:, None, None] + 1) % n) * na + ib[None]
+            lower = r_c > c_c
+            r_c, c_c = np.where(lower, c_c, r_c).ravel(), np.where(lower, r_c, c_c).ravel()
+            pr = np.concatenate([pr, r_c])
+            pc = np.concatenate([pc, c_c])
         Qu = _upper(sp.csc_matrix(Q_aa)).tocoo()
         rows = np.concatenate([pr, Qu.row])
         cols = np.concatenate([pc, Qu.col])
@@ -142,18 +159,27 @@ class QPStructure:
         lb: np.ndarray,
         ub: np.ndarray,
         nu_penalty: float,
+        C: np.ndarray | None = None,
     ) -> QP:
         """Fill the pattern.
 
         Args:
             H: (N, na, na) convexified reduced Hessian blocks.
+            C: (N, na, na) coupling blocks P[k, k+1] (only with ``coupled``; None is
+                zero).
             q: (N*na,) linear term of the step (gradient incl. regularisation).
             J_o: (N, n_o, na) reduced Jacobian; g_o: (N, n_o) row values.
             lb, ub: (N*na,) step bounds (variable bounds and trust region).
             nu_penalty: l1 penalty weight on the slacks.
         """
         P = self._P.copy()
-        P.data = self._P_map @ H[:, self._iu, self._ju].ravel() + self._P_const
+        vals = H[:, self._iu, self._ju].ravel()
+        if self.coupled:
+            cv = np.zeros(self.n * self.na * self.na) if C is None else np.asarray(C).ravel()
+            vals = np.concatenate([vals, cv])
+        elif C is not None:
+            raise ValueError("coupling blocks need a structure built with coupled=True")
+        P.data = self._P_map @ vals + self._P_const
         A = self._A.copy()
         A.data = self._A_map @ J_o.ravel() + self._A_const
         c = np.concatenate([q, np.full(self.n_s, nu_penalty)])

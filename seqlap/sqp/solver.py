@@ -51,9 +51,12 @@ class SQPOptions:
         eta: smallest ratio of actual to predicted merit reduction that accepts a step.
         penalty_init: initial l1 penalty weight; it grows with the multipliers.
         min_eig: floor of the clipped eigenvalues of the reduced Hessian blocks.
-        convexify: ``riccati`` (curvature moved along the dynamics, exact where the
-            Hessian is positive definite on them) or ``clip`` (each block's
-            eigenvalues clipped on its own); see :mod:`seqlap.sqp.linearise`.
+        convexify: ``augmented`` (exact reduced Hessian plus rho*J_A'J_A of the active
+            rows and bounds, neighbour-coupled P; superlinear near the solution) or
+            ``clip`` (each block's eigenvalues clipped on its own: linear, rate ~0.8
+            on a replan); see :mod:`seqlap.sqp.linearise`.
+        rho: first augmentation weight of ``augmented`` (grown x10 up to x1000 until
+            the QP Hessian is positive definite).
         qp_settings: options passed to the QP back end.
         callback: called with each iteration's log record (a dict).
     """
@@ -73,8 +76,8 @@ class SQPOptions:
     penalty_init: float = 10.0
     penalty_max: float = 1e9
     min_eig: float = 1e-6
-    convexify: str = "clip"
-    active_rho: float = 0.0
+    convexify: str = "augmented"
+    rho: float = 100.0
     qp_settings: dict[str, Any] = field(default_factory=dict)
     callback: Callable[[dict[str, Any]], None] | None = None
 
@@ -114,26 +117,45 @@ class SQPSolver:
         self.nlp = nlp
         self.options = options or SQPOptions()
         t0 = time.perf_counter()
-        self.lin = Linearizer(nlp, min_eig=self.options.min_eig, convexify=self.options.convexify)
-        lin = self.lin
-        n, na = nlp.n_intervals, lin.na
+        n = nlp.n_intervals
+        loc_v = nlp.local_vars
+        a_v = np.setdiff1d(np.arange(nlp.n_blk), loc_v)
         # regularisation in reduced variables
-        a_idx = (np.arange(n)[:, None] * nlp.n_blk + lin.a_v[None, :]).ravel()
+        a_idx = (np.arange(n)[:, None] * nlp.n_blk + a_v[None, :]).ravel()
         self.a_idx = a_idx
-        l_idx = (np.arange(n)[:, None] * nlp.n_blk + lin.loc_v[None, :]).ravel()
+        l_idx = (np.arange(n)[:, None] * nlp.n_blk + loc_v[None, :]).ravel()
         self.l_idx = l_idx
         Q = nlp.Q.tocsc()
         if Q[l_idx][:, :].nnz:
             raise AssertionError("regularisation must not act on local variables")
         self.Q_aa = Q[a_idx][:, a_idx].tocsc()
+        self.lin = Linearizer(
+            nlp,
+            min_eig=self.options.min_eig,
+            convexify=self.options.convexify,
+            Q_aa=self.Q_aa,
+            rho=self.options.rho,
+        )
+        lin = self.lin
+        if not np.array_equal(lin.a_v, a_v):
+            raise AssertionError("reduced variables differ between solver and linearizer")
         ngs = nlp.n_g_stage
         self.lo_o = nlp.lbg[:ngs][lin.oth_r]
         self.hi_o = nlp.ubg[:ngs][lin.oth_r]
         self.structure = QPStructure(
-            n, na, lin.n_o, self.lo_o, self.hi_o, lin.J_next_o, lin.next_cols_in_a, self.Q_aa
+            n,
+            lin.na,
+            lin.n_o,
+            self.lo_o,
+            self.hi_o,
+            lin.J_next_o,
+            lin.next_cols_in_a,
+            self.Q_aa,
+            coupled=self.options.convexify == "augmented",
         )
         self.backend = make_backend(self.options.qp, self.options.qp_settings)
         self._values = nlp.stage.map(n)
+        self._last_rho = 0.0
         self.build_time_s = time.perf_counter() - t0
 
     # ---- helpers ---------------------------------------------------------------------
@@ -238,10 +260,11 @@ class SQPSolver:
         need_lin = True
         for it in range(opt.max_iter + 1):
             if need_lin:
-                lin = lin_.evaluate(w, P, lam_o, active_rho=opt.active_rho)
+                lin = lin_.evaluate(w, P, lam_o)
                 timings["derivatives"] += lin.timings["jacobian"] + lin.timings["hessian"]
                 timings["condense"] += lin.timings["local"] + lin.timings["condense"]
                 kkt = self._kkt(lin, w, lam_o)
+                self._last_rho = lin.rho
             if (
                 kkt["primal"] <= opt.tol_primal
                 and kkt["dual"] <= opt.tol_dual
@@ -257,7 +280,7 @@ class SQPSolver:
             lb = np.maximum(nlp.lbw[self.a_idx] - wa, -radius)
             ub = np.minimum(nlp.ubw[self.a_idx] - wa, radius)
             q = lin.q.ravel() + (self.Q_aa @ wa)
-            qp = self.structure.build(lin.H, q, lin.J_o, lin.g_o, lb, ub, nu_pen)
+            qp = self.structure.build(lin.H, q, lin.J_o, lin.g_o, lb, ub, nu_pen, lin.C)
             res = self.backend.solve(qp, z_warm, y_warm)
             qp_iter_total += res.iterations
             timings["qp"] += res.time_s
@@ -281,6 +304,17 @@ class SQPSolver:
             r_lin = qp.A[:, : self.structure.n_d] @ d
             viol_lin = float(np.sum(np.maximum(qp.l - r_lin, 0.0) + np.maximum(r_lin - qp.u, 0.0)))
             pred = -quad + nu_pen * (viol0_sum - viol_lin)
+            if lin.H_exact is not None:
+                # the augmentation credits 0.5*rho*(|r_A|^2 - |J_A d + r_A|^2) to the
+                # model; predict with the exact (unaugmented) quadratic instead
+                quad_x = float(
+                    (lin.q_exact.ravel() + self.Q_aa @ wa) @ d
+                    + 0.5 * np.einsum("ka,kab,kb->", dm, lin.H_exact, dm)
+                    + 0.5 * d @ (self.Q_aa @ d)
+                )
+                pred_x = -quad_x + nu_pen * (viol0_sum - viol_lin)
+                if pred_x > 0.0:
+                    pred = pred_x
             w_trial = self._step(w, dm, lin)
             f_t, g_t = self._values_at(w_trial, P)
             viol_t = float(self._violation(g_t).sum())
@@ -296,13 +330,20 @@ class SQPSolver:
                     g_t[:, lin_.oth_r] - (lin.g_o + np.einsum("koa,ka->ko", lin.J_o, dm))
                 )
                 g_soc -= _next_term(lin_.J_next_o, lin_.next_cols_in_a, dm)
-                qp2 = self.structure.build(lin.H, q, lin.J_o, g_soc, lb, ub, nu_pen)
+                # the local rows (condensed out) get their correction in the local
+                # step; it moves the other rows through J_oc
+                de = lin_.local_correction(lin, g_t)
+                g_soc += np.einsum("kol,kl->ko", lin.J_oc, de)
+                q2 = q
+                if lin.aug is not None:
+                    q2 = lin_.augmented_gradient(lin, g_soc).ravel() + (self.Q_aa @ wa)
+                qp2 = self.structure.build(lin.H, q2, lin.J_o, g_soc, lb, ub, nu_pen, lin.C)
                 res2 = self.backend.solve(qp2, res.z, res.y)
                 qp_iter_total += res2.iterations
                 timings["qp"] += res2.time_s
                 if res2.status in ("solved", "inaccurate"):
                     d2 = res2.z[: self.structure.n_d].reshape(n, na)
-                    w_soc = self._step(w, d2, lin)
+                    w_soc = self._step(w, d2, lin, de)
                     f_s, g_s = self._values_at(w_soc, P)
                     phi_s = f_s + nu_pen * float(self._violation(g_s).sum())
                     ratio_s = (phi0 - phi_s) / pred if pred > 0 else -1.0
@@ -377,12 +418,13 @@ class SQPSolver:
             return "infeasible" if kkt["primal"] > opt.acceptable_primal else "failed"
         return "max_iterations"
 
-    def _step(self, w: np.ndarray, dm: np.ndarray, lin) -> np.ndarray:
-        """w + full step: reduced part dm (N, na), local part e + E dm."""
+    def _step(self, w: np.ndarray, dm: np.ndarray, lin, de: np.ndarray | None = None) -> np.ndarray:
+        """w + full step: reduced part dm (N, na), local part e (+ de) + E dm."""
         nlp = self.nlp
         Y = nlp.blocks(w).copy()
         Y[:, self.lin.a_v] += dm
-        Y[:, self.lin.loc_v] += lin.e + np.einsum("kla,ka->kl", lin.E, dm)
+        e = lin.e if de is None else lin.e + de
+        Y[:, self.lin.loc_v] += e + np.einsum("kla,ka->kl", lin.E, dm)
         return np.clip(Y.ravel(), nlp.lbw, nlp.ubw)
 
     def _record(self, it, f, kkt, step, radius, res, ratio, note) -> dict[str, Any]:
@@ -399,6 +441,7 @@ class SQPSolver:
             "qp_status": res.status,
             "ratio": ratio,
             "note": note,
+            "rho": self._last_rho,
         }
 
     def _emit(self, record: dict[str, Any]) -> None:
