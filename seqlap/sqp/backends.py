@@ -238,11 +238,21 @@ BACKENDS: dict[str, type[QPBackend]] = {
 
 
 def make_backend(name: str, settings: dict[str, Any] | None = None) -> QPBackend:
-    """A QP back end by name (``osqp``, ``clarabel``, ``cvxpy``)."""
-    if name == "cvxpy":
-        from seqlap.sqp.cvxpy_backend import CvxpyBackend
+    """A QP back end by name (``osqp``, ``clarabel``, ``cvxpy``).
 
-        return CvxpyBackend(settings)
+    ``settings`` go to the back end; for ``cvxpy``, ``settings["solver"]`` picks the
+    cvxpy solver.  Raises :class:`InputError` for an unknown name, and for ``cvxpy``
+    when cvxpy is not installed or the solver is unknown or not installed.
+    """
+    if name == "cvxpy":
+        try:
+            from seqlap.sqp.cvxpy_backend import CvxpyBackend
+        except ImportError as exc:  # pragma: no cover - scipy/cvxpy installation problems
+            raise InputError(
+                f"QP back end 'cvxpy' cannot be loaded ({exc}); choose osqp or clarabel"
+            ) from exc
+
+        return CvxpyBackend(settings)  # raises InputError if cvxpy or the solver is missing
     if name not in BACKENDS:
         raise InputError(f"unknown QP back end {name!r}: choose osqp, clarabel or cvxpy")
     return BACKENDS[name](settings)
