@@ -113,6 +113,13 @@ def _add_replan_parser(sub: Any) -> None:
         action="store_true",
         help="solve the updated problem from scratch instead of warm-starting (a check)",
     )
+    p.add_argument(
+        "--window",
+        nargs=2,
+        type=float,
+        metavar=("S", "LENGTH"),
+        help="replan only the stretch from S over LENGTH metres, entry and exit pinned",
+    )
     _add_problem_arguments(p)
     p.set_defaults(func=_cmd_replan, vehicle=None)
 
@@ -133,7 +140,12 @@ def _cmd_replan(args: argparse.Namespace) -> int:
         )
     friction_before = planner.friction
     if first.status in ("optimal", "acceptable"):
-        sol = planner.replan(list(scenario.update), cold=args.cold)
+        if args.window is not None and args.cold:
+            raise InputError(
+                "--window and --cold exclude each other: a window starts from the plan"
+            )
+        window = tuple(args.window) if args.window is not None else None
+        sol = planner.replan(list(scenario.update), cold=args.cold, window=window)
     else:
         sol = None
     initial = first.summary()
@@ -147,6 +159,8 @@ def _cmd_replan(args: argparse.Namespace) -> int:
         replan["optimiser_time_s"] = float(sol.solve_time_s)
         replan["warm_start"] = not args.cold
         replan["lap_time_change_s"] = sol.lap_time_s - first.lap_time_s
+        if "window" in sol.stats:
+            replan["window"] = sol.stats["window"]
         summary["replan"] = replan
         statuses.append(sol.status)
         if not args.quiet:

@@ -104,6 +104,8 @@ class Planner:
         self.model = build_model(self.vehicle, model, tyres)
         self.nlp = build_nlp(self.track, self.model, self.basis.kind, self.basis.n_coeffs)
         options = dict(solver_options or {})
+        self._options = options
+        self._windows: dict[tuple[int, int], tuple[Any, Any]] = {}
         if solver == "sqp":
             from seqlap.sqp.solver import SQPOptions, SQPSolver
 
@@ -137,6 +139,7 @@ class Planner:
         friction: FrictionMap | float | Sequence[Any] | None = None,
         *,
         cold: bool = False,
+        window: tuple[float, float] | None = None,
     ) -> Solution:
         """Replan after a friction update.
 
@@ -146,6 +149,11 @@ class Planner:
                 ``ScalePatch``).  None keeps the current map.
             cold: solve from scratch instead of warm-starting (a check that the warm
                 start did not stop in a worse local optimum).
+            window: ``(s_start_m, length_m)``: re-optimise only that stretch, with
+                entry and exit pinned to the current plan (see
+                :mod:`seqlap.window`), and return the stitched lap.  Needs a
+                previous solution; the window's solver is built on first use and
+                kept for later replans of the same stretch.
 
         Returns:
             The new solution; ``stats`` holds ``fit_time_s`` and the total time from
@@ -160,6 +168,15 @@ class Planner:
             else:
                 new_map = _as_friction(friction)
             params, fit_time = self._fit(new_map)
+            if window is not None:
+                if self._last is None or cold:
+                    raise InputError(
+                        "a windowed replan starts from the current plan: call solve() first, "
+                        "and do not combine window with cold"
+                    )
+                sol = self._run_window(params, window, fit_time_s=fit_time, t_start=t_start)
+                self.friction, self._params, self._last = new_map, params, sol
+                return sol
             if cold or self._last is None:
                 w0 = initial_guess(self.nlp, params)
                 lam = None
@@ -182,6 +199,74 @@ class Planner:
         )
         self._fit_result = fit
         return self.nlp.parameters(fit), time.perf_counter() - t0
+
+    def _window_solver(self, window: tuple[float, float]):
+        from seqlap.window import make_window
+
+        s_start, length = (float(v) for v in window)
+        win = make_window(self.nlp, s_start, length)
+        key = (win.k0, win.m)
+        if key not in self._windows:
+            if self.solver_name == "sqp":
+                from seqlap.sqp.solver import SQPOptions, SQPSolver
+
+                solver: Any = SQPSolver(win.nlp, SQPOptions(qp=self.qp_name, **self._options))
+            else:
+                from reference.ipopt import IpoptSolver
+
+                solver = IpoptSolver(win.nlp, self._options, compiled=False)
+            self._windows[key] = (win, solver)
+        return self._windows[key]
+
+    def _run_window(self, params, window, *, fit_time_s: float, t_start: float) -> Solution:
+        """Solve one window from the last plan and stitch it into the lap."""
+        last = self._last
+        win, solver = self._window_solver(window)
+        p_win = win.params(params)
+        w0, lam0 = win.start(last.w, last.lam_g)
+        if self.solver_name == "sqp":
+            res = solver.solve(p_win, w0, lam0)
+            stats: dict[str, Any] = {"kkt": res.kkt, "qp_iterations": res.qp_iterations}
+        else:
+            lam_x0 = None
+            if lam0 is not None and last.stats.get("lam_x") is not None:
+                nb = self.nlp.n_blk
+                lam_x_full = np.asarray(last.stats["lam_x"]).reshape(self.nlp.n_intervals, nb)
+                lam_x0 = lam_x_full[win.blocks].ravel()
+            res = solver.solve(p_win, w0, lam0, lam_x0)
+            stats = {"return_status": res.return_status}
+            lam_x_new = None
+            if last.stats.get("lam_x") is not None:
+                nb = self.nlp.n_blk
+                lam_x_new = np.asarray(last.stats["lam_x"]).reshape(-1, nb).copy()
+                lam_x_new[win.blocks[: win.m]] = np.asarray(res.lam_x).reshape(-1, nb)[: win.m]
+                lam_x_new = lam_x_new.ravel()
+            stats["lam_x"] = lam_x_new
+        w, lam_g = win.stitch(last.w, last.lam_g, res.w, res.lam_g)
+        total = time.perf_counter() - t_start
+        stats.update(
+            {
+                "fit_time_s": fit_time_s,
+                "total_time_s": total,
+                "window": {"s_start_m": win.s_start_m, "length_m": win.length_m, "m": win.m},
+            }
+        )
+        return make_solution(
+            self.nlp,
+            params,
+            w,
+            track=self.track,
+            friction=self._fit_result,
+            status=res.status,
+            solver=self.solver_name,
+            qp=self.qp_name,
+            iterations=res.iterations,
+            solve_time_s=res.solve_time_s,
+            build_time_s=self.build_time_s,
+            lam_g=lam_g,
+            stats=stats,
+            vehicle_name=self.vehicle.name,
+        )
 
     def _run(self, params, w0, lam, *, fit_time_s: float, t_start: float) -> Solution:
         if self.solver_name == "sqp":

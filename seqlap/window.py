@@ -1,0 +1,188 @@
+"""Windowed replanning: one stretch of the lap re-optimised, the rest kept.
+
+A window of m intervals starting at grid point k0 becomes an NLP of its own with
+the same stage function and the same periodic layout (so every solver runs on it
+unchanged), of m + 1 blocks:
+
+- blocks 0 .. m-1 are the intervals k0 .. k0+m-1 of the lap;
+- block m stands for grid point k0+m, where the window hands back to the plan.
+
+Entry and exit are pinned to the current plan: the states and controls of block 0
+and of block m have equal lower and upper bounds (Gamma_y excepted: its
+load-transfer equality fixes it).  Rows that then involve pinned variables only
+(the path rows at both ends, and everything block m has beyond its own
+collocation and load-transfer equalities: its continuity back to block 0 and its
+rate rows) get infinite bounds; they hold already, in the plan the window is cut
+from.  All other rows are those of the full lap, so a stitched solution satisfies
+the full NLP's rows when the window's solve succeeds.
+
+The window's objective is the time over blocks 0 .. m plus the regularisation on
+them; the lap time of the stitched solution is evaluated on the full NLP.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from seqlap.collocation import CollocationNLP, _regularisation_matrix
+from seqlap.errors import InputError
+
+#: Fewest intervals a window may have.
+MIN_WINDOW_INTERVALS = 5
+
+
+@dataclass
+class Window:
+    """A stretch of the lap as an NLP of its own (see the module docstring).
+
+    Attributes:
+        full: the full-lap NLP.
+        k0: first grid point of the window.
+        m: number of re-optimised intervals.
+        blocks: (m+1,) full-lap interval index of each window block.
+        nlp: the window NLP (m+1 blocks); its pinned bounds are set by :meth:`start`.
+    """
+
+    full: CollocationNLP
+    k0: int
+    m: int
+    blocks: np.ndarray
+    nlp: CollocationNLP
+
+    @property
+    def s_start_m(self) -> float:
+        """Arc length of the window's first grid point [m]."""
+        return float(self.full.s_m[self.k0])
+
+    @property
+    def length_m(self) -> float:
+        """Length of the re-optimised stretch [m]."""
+        return self.m * self.full.ds_m
+
+    def params(self, full_params: np.ndarray) -> np.ndarray:
+        """(m+1, n_p) stage parameters of the window from the lap's (N, n_p)."""
+        return np.asarray(full_params)[self.blocks]
+
+    def start(
+        self, w_full: np.ndarray, lam_full: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Pin entry and exit to the plan ``w_full`` and cut out the start point.
+
+        Returns the window's scaled primal vector and its row multipliers (rows
+        relaxed at the ends get zero multipliers).
+        """
+        full, nlp = self.full, self.nlp
+        nb, ngs = full.n_blk, full.n_g_stage
+        W = full.blocks(w_full)[self.blocks]
+        lbw = nlp.lbw.reshape(self.m + 1, nb)
+        ubw = nlp.ubw.reshape(self.m + 1, nb)
+        base_lo = full.lbw.reshape(full.n_intervals, nb)[self.blocks]
+        base_hi = full.ubw.reshape(full.n_intervals, nb)[self.blocks]
+        lbw[:] = base_lo
+        ubw[:] = base_hi
+        pin = self._pinned_columns()
+        for b in (0, self.m):
+            lbw[b, pin] = W[b, pin]
+            ubw[b, pin] = W[b, pin]
+        w0 = np.clip(W.ravel(), nlp.lbw, nlp.ubw)
+        lam0 = None
+        if lam_full is not None:
+            lam = np.asarray(lam_full, dtype=float).reshape(full.n_intervals, ngs)[self.blocks]
+            lam = np.where(np.isfinite(nlp.lbg) | np.isfinite(nlp.ubg), lam.ravel(), 0.0)
+            lam0 = lam
+        return w0, lam0
+
+    def stitch(
+        self,
+        w_full: np.ndarray,
+        lam_full: np.ndarray | None,
+        w_win: np.ndarray,
+        lam_win: np.ndarray | None,
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """The lap with blocks 0 .. m-1 of the window's solution put back.
+
+        Multipliers of rows the window relaxed keep the plan's values.
+        """
+        full = self.full
+        ngs = full.n_g_stage
+        W = full.blocks(w_full).copy()
+        W[self.blocks[: self.m]] = self.nlp.blocks(w_win)[: self.m]
+        if lam_full is None or lam_win is None:
+            return W.ravel(), None
+        L = np.asarray(lam_full, dtype=float).reshape(full.n_intervals, ngs).copy()
+        Lw = np.asarray(lam_win, dtype=float).reshape(self.m + 1, ngs)
+        kept = (np.isfinite(self.nlp.lbg) | np.isfinite(self.nlp.ubg)).reshape(self.m + 1, ngs)
+        inner = L[self.blocks[: self.m]]
+        L[self.blocks[: self.m]] = np.where(kept[: self.m], Lw[: self.m], inner)
+        return W.ravel(), L.ravel()
+
+    def _pinned_columns(self) -> np.ndarray:
+        """Block columns pinned at the ends: X and U without Gamma_y."""
+        full = self.full
+        cols = list(range(full.nx + full.nu))
+        if "gamma_y" in full.model.controls:
+            cols.remove(full.nx + full.model.controls.index("gamma_y"))
+        return np.array(cols, dtype=int)
+
+
+def make_window(nlp: CollocationNLP, s_start_m: float, length_m: float) -> Window:
+    """The window of the lap NLP ``nlp`` from ``s_start_m`` over ``length_m``.
+
+    The start is rounded to the nearest grid point and the length up to whole
+    intervals; s wraps around the lap.
+
+    Raises:
+        InputError: a non-finite start, a length shorter than
+            :data:`MIN_WINDOW_INTERVALS` intervals or not shorter than the lap.
+    """
+    n, ds = nlp.n_intervals, nlp.ds_m
+    lap = n * ds
+    if not np.isfinite(s_start_m) or not np.isfinite(length_m):
+        raise InputError(f"window ({s_start_m}, {length_m}): give a finite start and length in m")
+    m = int(np.ceil(length_m / ds - 1e-9))
+    if m < MIN_WINDOW_INTERVALS:
+        raise InputError(
+            f"window length {length_m:g} m is under {MIN_WINDOW_INTERVALS} intervals of "
+            f"{ds:.3g} m: give a longer stretch"
+        )
+    if m + 1 >= n:
+        raise InputError(
+            f"window length {length_m:g} m covers the whole {lap:.0f} m lap: replan the full "
+            "lap instead (no window)"
+        )
+    k0 = int(np.rint((s_start_m % lap) / ds)) % n
+    blocks = (k0 + np.arange(m + 1)) % n
+    ngs, nb = nlp.n_g_stage, nlp.n_blk
+    lbg = nlp.lbg.reshape(n, ngs)[blocks].copy()
+    ubg = nlp.ubg.reshape(n, ngs)[blocks].copy()
+    local = set(nlp.local_rows.tolist())
+    names = nlp.row_names
+    path_rows = [
+        i
+        for i, r in enumerate(names)
+        if not r.startswith(("coll", "cont", "rate")) and i not in local
+    ]
+    # rows with pinned variables only: path rows at both ends, block m's non-local rows
+    lbg[0, path_rows] = -np.inf
+    ubg[0, path_rows] = np.inf
+    free_end = [i for i in range(ngs) if i not in local]
+    lbg[m, free_end] = -np.inf
+    ubg[m, free_end] = np.inf
+    sub = dataclasses.replace(
+        nlp,
+        n_intervals=m + 1,
+        s_m=nlp.s_m[blocks].copy(),
+        lbw=nlp.lbw.reshape(n, nb)[blocks].ravel().copy(),
+        ubw=nlp.ubw.reshape(n, nb)[blocks].ravel().copy(),
+        lbg=lbg.ravel(),
+        ubg=ubg.ravel(),
+        Q=_regularisation_matrix(nlp.model, m + 1, nlp.u_scale),
+        track_params=nlp.track_params[blocks].copy(),
+        n_lo_m=nlp.n_lo_m[blocks].copy(),
+        n_hi_m=nlp.n_hi_m[blocks].copy(),
+        _nlp_cache={},
+    )
+    return Window(full=nlp, k0=k0, m=m, blocks=blocks, nlp=sub)

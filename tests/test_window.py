@@ -1,0 +1,53 @@
+"""Windowed replanning: a stretch re-optimised with entry and exit pinned."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from seqlap.errors import InputError
+from seqlap.friction import CirclePatch, FrictionMap
+from seqlap.planner import Planner
+from seqlap.track import Track
+from seqlap.window import make_window
+
+
+@pytest.fixture(scope="module")
+def planned():
+    track = Track.example(ds_m=10.0)
+    planner = Planner(track, "devbot", 1.0, solver="ipopt")
+    first = planner.solve()
+    assert first.status == "optimal"
+    k = track.n_points // 3
+    patch = [CirclePatch(float(track.x_m[k]), float(track.y_m[k]), 25.0, 0.6)]
+    return planner, first, patch, float(track.s_m[k])
+
+
+def test_window_replan_is_feasible_and_only_changes_the_window(planned) -> None:
+    planner, first, patch, s_patch = planned
+    planner._last, planner.friction = first, FrictionMap.constant(1.0)
+    win = planner.replan(patch, window=(s_patch - 150.0, 350.0))
+    assert win.status == "optimal"
+    assert win.max_violation <= 1e-6  # rows and bounds of the whole lap
+    info = win.stats["window"]
+    k0 = round(info["s_start_m"] / planner.nlp.ds_m)
+    inside = (np.arange(planner.nlp.n_intervals) - k0) % planner.nlp.n_intervals < info["m"]
+    assert np.allclose(win.n_m[~inside], first.n_m[~inside], atol=1e-9)
+    assert np.max(np.abs(win.n_m[inside] - first.n_m[inside])) > 1e-3  # it did replan
+    # a full replan can do at least as well (the window is one of its candidates)
+    planner._last, planner.friction = first, FrictionMap.constant(1.0)
+    full = planner.replan(patch)
+    assert full.status == "optimal"
+    assert full.lap_time_s <= win.lap_time_s + 1e-6
+    assert win.lap_time_s > first.lap_time_s  # less grip costs time
+
+
+def test_window_needs_a_plan_and_a_sane_length(planned) -> None:
+    planner, *_ = planned
+    with pytest.raises(InputError, match="whole"):
+        make_window(planner.nlp, 0.0, 1e5)
+    with pytest.raises(InputError, match="longer"):
+        make_window(planner.nlp, 0.0, 5.0)
+    fresh = Planner(Track.example(ds_m=10.0), "devbot", 1.0, solver="ipopt")
+    with pytest.raises(InputError, match="solve"):
+        fresh.replan(1.0, window=(0.0, 300.0))
