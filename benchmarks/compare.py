@@ -39,6 +39,7 @@ from seqlap.friction import (
     CirclePatch,
     FrictionBasis,
     FrictionMap,
+    PolygonPatch,
     fit_wheel_friction,
     load_friction_files,
     load_scenario,
@@ -48,11 +49,14 @@ from seqlap.model import build_model
 from seqlap.sqp.solver import SQPOptions, SQPSolver
 from seqlap.track import Track
 from seqlap.vehicle import load_vehicle
+from seqlap.window import make_window
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 RESULTS = ROOT / "benchmarks" / "results"
 SQP_BACKENDS = ("osqp", "clarabel", "cvxpy")
+WINDOW_LENGTH_M = 500.0  # windowed replans: this stretch, starting this far before the update
+WINDOW_LEAD_M = 150.0
 
 
 @dataclass
@@ -139,6 +143,24 @@ def replan_rows(
     res, t = _median_run(warm_ipopt, repeats)
     lap = prob.nlp.lap_time(res.w, p1)
     rows.append(Row(case, "ipopt-warm", res.status, lap, res.iterations, t, lap - ref))
+    centre = _update_location(prob.track, update)
+    if centre is not None:
+        win = make_window(prob.nlp, centre - WINDOW_LEAD_M, WINDOW_LENGTH_M)
+        win_solver = IpoptSolver(win.nlp, compiled=False)
+        lam_x = np.asarray(first.lam_x).reshape(prob.nlp.n_intervals, prob.nlp.n_blk)
+
+        def window_ipopt():
+            params = win.params(prob.params(before.patched(update)))
+            w0, lam0 = win.start(first.w, first.lam_g)
+            r = win_solver.solve(params, w0, lam0, lam_x[win.blocks].ravel())
+            return r, win.stitch(first.w, first.lam_g, r.w, r.lam_g)[0]
+
+        (r, w_st), t = _median_run(window_ipopt, repeats)
+        lap = prob.nlp.lap_time(w_st, p1)
+        viol = max(prob.nlp.violation(w_st, p1))
+        status = r.status if viol <= 1e-6 else f"{r.status} (lap viol {viol:.1e})"
+        label = f"ipopt-window {WINDOW_LENGTH_M:.0f} m"
+        rows.append(Row(case, label, status, lap, r.iterations, t, lap - ref))
     for name, solver in prob.sqp.items():
 
         def warm_sqp(s=solver):
@@ -149,6 +171,20 @@ def replan_rows(
         lap = prob.nlp.lap_time(r.w, p1)
         rows.append(Row(case, f"sqp-{name}", r.status, lap, r.iterations, t, lap - ref))
     return rows
+
+
+def _update_location(track: Track, update: tuple) -> float | None:
+    """Arc length [m] of the track point nearest the first local patch, or None."""
+    for patch in update:
+        if isinstance(patch, CirclePatch):
+            x, y = patch.x_m, patch.y_m
+        elif isinstance(patch, PolygonPatch):
+            x, y = np.mean(np.asarray(patch.vertices), axis=0)
+        else:
+            continue
+        k = int(np.argmin(np.hypot(track.x_m - x, track.y_m - y)))
+        return float(track.s_m[k])
+    return None
 
 
 def _ratios(rows: list[Row]) -> None:
