@@ -257,16 +257,7 @@ def test_cvxpy_rebuilds_when_the_finite_bounds_change():
 @pytest.mark.parametrize(
     "name",
     [
-        pytest.param(
-            "osqp",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="OSQPBackend clips infinite bounds to BIG = 1e20 < OSQP_INFTY = 1e30, "
-                "so OSQP takes them as finite and its infeasibility test never fires "
-                "(max_iterations); "
-                "with BIG = 1e30 it reports infeasible",
-            ),
-        ),
+        "osqp",
         "clarabel",
         "cvxpy",
     ],

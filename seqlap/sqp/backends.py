@@ -22,7 +22,7 @@ import scipy.sparse as sp
 from seqlap.errors import InputError
 from seqlap.sqp.qp import QP
 
-BIG = 1e20  # stands for infinity in the solvers
+BIG = 1e30  # OSQP takes bounds at or beyond 1e30 as infinite (OSQP_INFTY)
 
 
 @dataclass(frozen=True)
@@ -174,7 +174,10 @@ class ClarabelBackend(QPBackend):
         if self._solver is None or self._pattern_changed(qp):
             A = self._build(qp)
             eq, up, lo, ub, lb, _, _ = self._layout
-            cones = [clarabel.ZeroConeT(int(eq.sum())), clarabel.NonnegativeConeT(int(up.sum() + lo.sum() + ub.sum() + lb.sum()))]
+            cones = [
+                clarabel.ZeroConeT(int(eq.sum())),
+                clarabel.NonnegativeConeT(int(up.sum() + lo.sum() + ub.sum() + lb.sum())),
+            ]
             settings = clarabel.DefaultSettings()
             for k, v in self.settings.items():
                 setattr(settings, k, v)
