@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import scipy.sparse as sp
@@ -57,7 +57,7 @@ class OSQPBackend(QPBackend):
     """OSQP's own API: bounds as identity rows, update of values, primal-dual warm start."""
 
     name = "osqp"
-    DEFAULTS: dict[str, Any] = {
+    DEFAULTS: ClassVar[dict[str, Any]] = {
         "eps_abs": 1e-6,
         "eps_rel": 1e-6,
         "max_iter": 20000,
@@ -128,7 +128,7 @@ class ClarabelBackend(QPBackend):
     """Clarabel's own API: rows split into zero and nonnegative cones once."""
 
     name = "clarabel"
-    DEFAULTS: dict[str, Any] = {
+    DEFAULTS: ClassVar[dict[str, Any]] = {
         "verbose": False,
         "tol_gap_abs": 1e-9,
         "tol_gap_rel": 1e-9,
