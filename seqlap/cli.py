@@ -8,9 +8,11 @@ exit code 2; ``--debug`` shows the traceback instead.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -131,7 +133,8 @@ def _cmd_replan(args: argparse.Namespace) -> int:
     if args.vehicle is None:
         args.vehicle = scenario.vehicle
     planner = _make_planner(args, str(scenario.track_path), scenario.friction)
-    first = planner.solve()
+    with _solver_output():
+        first = planner.solve()
     if not args.quiet:
         print(
             f"seqlap: initial plan {first.status}, lap time {first.lap_time_s:.3f} s; "
@@ -145,7 +148,8 @@ def _cmd_replan(args: argparse.Namespace) -> int:
                 "--window and --cold exclude each other: a window starts from the plan"
             )
         window = tuple(args.window) if args.window is not None else None
-        sol = planner.replan(list(scenario.update), cold=args.cold, window=window)
+        with _solver_output():
+            sol = planner.replan(list(scenario.update), cold=args.cold, window=window)
     else:
         sol = None
     initial = first.summary()
@@ -230,7 +234,10 @@ def _make_planner(args: argparse.Namespace, track_path: str | None, friction: An
     if args.solver == "sqp":
         options: dict[str, Any] = {"callback": _progress(args)}
     else:
-        options = {"print_level": 5 if args.verbose else 0}
+        # IPOPT's own iteration table is the progress; _solver_output sends it to stderr
+        options = {"print_level": 0 if args.quiet else 5}
+        if args.verbose:
+            options["print_timing_statistics"] = "yes"
     if not args.quiet:
         print(
             f"seqlap: {track.name} ({track.length_m:.0f} m, {track.n_points} intervals), "
@@ -260,10 +267,30 @@ def _finish(summary: dict[str, Any], args: argparse.Namespace, statuses: list[st
     return 0
 
 
+@contextlib.contextmanager
+def _solver_output() -> Iterator[None]:
+    """Send what compiled solvers print (IPOPT writes to file descriptor 1) to stderr,
+    so that stdout carries results only (``--summary -``)."""
+    sys.stdout.flush()
+    try:
+        saved = os.dup(1)
+    except OSError:  # no real stdout (embedded interpreter): leave it alone
+        yield
+        return
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def _cmd_plan(args: argparse.Namespace) -> int:
     friction = _friction_argument(args)
     planner = _make_planner(args, args.track, friction)
-    sol = planner.solve()
+    with _solver_output():
+        sol = planner.solve()
     summary = sol.summary()
     if not args.quiet:
         print(
