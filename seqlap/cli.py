@@ -45,6 +45,7 @@ def _build_parser() -> argparse.ArgumentParser:
 
 def _add_problem_arguments(p: argparse.ArgumentParser) -> None:
     """Options shared by ``plan`` and ``replan``: vehicle, model, grid and solver."""
+    from seqlap.collocation import TYRE_FRICTION
     from seqlap.model import MODELS, TYRE_MODELS
     from seqlap.planner import DEFAULT_QP, DEFAULT_SOLVER, QP_BACKENDS, SOLVERS
 
@@ -56,6 +57,12 @@ def _add_problem_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--model", default="double_track", choices=list(MODELS), help="vehicle model")
     p.add_argument("--tyres", default="extended", choices=list(TYRE_MODELS), help="tyre model")
+    p.add_argument(
+        "--tyre-friction",
+        default="reference",
+        choices=list(TYRE_FRICTION),
+        help="mu in the lateral tyre force: along the reference line (paper) or per wheel",
+    )
     p.add_argument("--ds", type=float, default=None, help="grid step in metres (default 3.0)")
     p.add_argument("--solver", default=DEFAULT_SOLVER, choices=list(SOLVERS), help="NLP solver")
     p.add_argument(
@@ -254,6 +261,7 @@ def _make_planner(args: argparse.Namespace, track_path: str | None, friction: An
         qp=args.qp,
         tyres=args.tyres,
         solver_options=options,
+        tyre_friction=args.tyre_friction,
     )
 
 

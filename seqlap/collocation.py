@@ -45,6 +45,8 @@ from seqlap.model import STATES, VehicleModel
 DEGREE = 3
 #: Fewest intervals accepted for a lap.
 MIN_INTERVALS = 20
+#: Which friction scales the lateral tyre force (see :func:`build_nlp`).
+TYRE_FRICTION = ("reference", "wheel")
 
 
 def legendre_coefficients(d: int = DEGREE) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -127,6 +129,7 @@ class CollocationNLP:
     row_names: tuple[str, ...]
     n_lo_m: np.ndarray
     n_hi_m: np.ndarray
+    tyre_friction: str = "reference"
     _nlp_cache: dict = field(default_factory=dict, repr=False)
 
     # ---- sizes -------------------------------------------------------------------
@@ -178,6 +181,17 @@ class CollocationNLP:
         if "load_transfer" in self.row_names:
             idx.append(self.row_names.index("load_transfer"))
         return np.array(idx, dtype=int)
+
+    def tyre_mu(self, p: ca.SX, n_m: ca.SX) -> ca.SX:
+        """mu per wheel (4,) of the lateral tyre force for stage parameters ``p``
+        (n_p,) at offset ``n_m`` [m] (see ``tyre_friction`` of :func:`build_nlp`)."""
+        d = DEGREE
+        if self.tyre_friction == "reference":
+            return p[d + 1 : d + 5]
+        nc = self.friction.n_coeffs
+        coeffs = p[d + 5 : d + 5 + 4 * nc]
+        centres = p[d + 5 + 4 * nc : d + 5 + 5 * nc]
+        return _friction_expr(self.friction, n_m, coeffs, centres, p[-1])
 
     # ---- parameters ------------------------------------------------------------
     def parameters(self, friction) -> np.ndarray:
@@ -432,7 +446,11 @@ def _friction_expr(layout: FrictionLayout, n: ca.SX, coeffs: ca.SX, centres: ca.
 
 
 def build_nlp(
-    track, model: VehicleModel, friction_kind: str = "gaussian", n_coeffs: int = 11
+    track,
+    model: VehicleModel,
+    friction_kind: str = "gaussian",
+    n_coeffs: int = 11,
+    tyre_friction: str = "reference",
 ) -> CollocationNLP:
     """Transcribe the minimum-lap-time problem on ``track`` with ``model``.
 
@@ -441,6 +459,14 @@ def build_nlp(
         model: a :class:`seqlap.model.VehicleModel`.
         friction_kind: ``gaussian`` or ``linear`` (structure of the friction fit).
         n_coeffs: basis functions per wheel (2 for linear).
+        tyre_friction: which mu scales the lateral tyre force (5).  ``reference``
+            (the paper): mu along the reference line at s, whatever the car's
+            offset n; the per-wheel fit mu_ij(n) limits the Kamm circles only.
+            ``wheel``: the per-wheel fit mu_ij(n) at the car's offset, in the tyre
+            force and the Kamm circles alike.  With a local spot on the reference
+            line (an oil spot) ``reference`` takes the grip away across the whole
+            width there, so the car cannot corner around the spot; ``wheel`` lets
+            it.  Smooth maps give nearly the same lap either way.
 
     Raises:
         InputError: too few intervals, or the track too narrow for the car.
@@ -450,6 +476,10 @@ def build_nlp(
         raise InputError(
             f"ds = {track.ds_m:.3g} m gives only {n} intervals on a {track.length_m:.0f} m lap; "
             f"use a smaller --ds (at least {MIN_INTERVALS} intervals are needed)"
+        )
+    if tyre_friction not in TYRE_FRICTION:
+        raise InputError(
+            f"unknown tyre friction {tyre_friction!r}: choose one of {', '.join(TYRE_FRICTION)}"
         )
     if friction_kind not in ("gaussian", "linear"):
         raise InputError(f"unknown friction basis {friction_kind!r}: choose gaussian or linear")
@@ -488,16 +518,22 @@ def build_nlp(
     coll = []
     dt = 0.0
     x_end = D[0] * xs
+
+    def tyre_mu(x_scaled):
+        if tyre_friction == "reference":
+            return mu_ref
+        return _friction_expr(layout, x_scaled[0] * x_scale[0], coeffs, centres, sigma)
+
     for j in range(1, d + 1):
         slope = sum(C[r, j] * pts[r] for r in range(d + 1))
-        dxds, sf = model.dynamics(pts[j] * x_scale, u_phys, kappa[j], mu_ref)
+        dxds, sf = model.dynamics(pts[j] * x_scale, u_phys, kappa[j], tyre_mu(pts[j]))
         coll.append(slope - ds * dxds / x_scale)
         dt = dt + ds * B[j] * sf
         x_end = x_end + D[j] * pts[j]
     x0_phys = xs * x_scale
     mu_wheel = _friction_expr(layout, x0_phys[0], coeffs, centres, sigma)
-    h_path = model.path(x0_phys, u_phys, mu_wheel, mu_ref)
-    _, sf0 = model.dynamics(x0_phys, u_phys, kappa[0], mu_ref)
+    h_path = model.path(x0_phys, u_phys, mu_wheel, tyre_mu(xs))
+    _, sf0 = model.dynamics(x0_phys, u_phys, kappa[0], tyre_mu(xs))
     rate_rows, rate_names, rate_lo, rate_hi = [], [], [], []
     for i, name in enumerate(model.controls):
         du = u_next[i] - us[i]
@@ -558,6 +594,7 @@ def build_nlp(
         row_names=row_names,
         n_lo_m=n_lo,
         n_hi_m=n_hi,
+        tyre_friction=tyre_friction,
     )
 
 

@@ -67,6 +67,9 @@ class Planner:
         tyres: ``extended`` or ``simple``.
         basis: friction-fit basis (Gaussian by default, paper eq. 15).
         solver_options: options for the solver (``SQPOptions`` fields or IPOPT options).
+        tyre_friction: ``reference`` (the paper: mu along the reference line in the
+            tyre force) or ``wheel`` (the per-wheel fit at the car's offset); see
+            :func:`seqlap.collocation.build_nlp`.
     """
 
     def __init__(
@@ -82,6 +85,7 @@ class Planner:
         tyres: str = "extended",
         basis: FrictionBasis | None = None,
         solver_options: dict[str, Any] | None = None,
+        tyre_friction: str = "reference",
     ):
         if solver not in SOLVERS:
             raise InputError(f"unknown solver {solver!r}: choose one of {', '.join(SOLVERS)}")
@@ -102,7 +106,9 @@ class Planner:
         self.qp_name = qp if solver == "sqp" else None
         self.basis = basis or FrictionBasis()
         self.model = build_model(self.vehicle, model, tyres)
-        self.nlp = build_nlp(self.track, self.model, self.basis.kind, self.basis.n_coeffs)
+        self.nlp = build_nlp(
+            self.track, self.model, self.basis.kind, self.basis.n_coeffs, tyre_friction
+        )
         options = dict(solver_options or {})
         self._options = options
         self._windows: dict[tuple[int, int], tuple[Any, Any]] = {}

@@ -254,11 +254,12 @@ def make_solution(
     parts = nlp.unpack(w)
     x, u = parts["x"], parts["u"]
     mu_ref = params[:, DEGREE + 1 : DEGREE + 5]
+    mu_wheel = np.asarray(friction.mu(parts["n"]), dtype=float)
+    mu_tyre = mu_ref if nlp.tyre_friction == "reference" else mu_wheel
     fx, fy, fz, ax, ay, gamma_y = (
-        np.asarray(out) for out in model.outputs.map(n)(x.T, u.T, mu_ref.T)
+        np.asarray(out) for out in model.outputs.map(n)(x.T, u.T, mu_tyre.T)
     )
     fx, fy, fz = fx.T, fy.T, fz.T
-    mu_wheel = np.asarray(friction.mu(parts["n"]), dtype=float)
     capacity = mu_wheel * fz
     positive = capacity > 0.0
     kamm = np.full_like(capacity, np.nan)
@@ -329,9 +330,11 @@ def forward_check(
     The model's ODE dx/ds (with the time t as a sixth state, dt/ds = SF) is
     integrated with :func:`scipy.integrate.solve_ivp` interval by interval from the
     optimal X_0 over the whole lap, carrying the integrated state across the grid
-    points.  On interval k the control is U_k and mu_ref is params[k, 4:8], as in
-    the NLP; the curvature is the continuous ``track.at(s).kappa_radpm`` (the NLP
-    samples it at s_k and the collocation points).  Integrated states are compared
+    points.  On interval k the control is U_k and the tyre friction that of the
+    NLP (mu_ref of interval k, or the per-wheel fit of interval k at the integrated
+    offset n, see ``tyre_friction`` in :func:`seqlap.collocation.build_nlp`); the
+    curvature is the continuous ``track.at(s).kappa_radpm`` (the NLP samples it at
+    s_k and the collocation points).  Integrated states are compared
     with the collocation states at s_k and at the collocation points.
 
     Args:
@@ -371,7 +374,6 @@ def forward_check(
     n, nx, ds = nlp.n_intervals, nlp.nx, nlp.ds_m
     parts = nlp.unpack(w)
     u = parts["u"]
-    mu_ref = params[:, DEGREE + 1 : DEGREE + 5]
     dt = np.asarray(nlp.functions()["dt"](w, nlp.flat_parameters(params))).ravel()
     lap_time_coll = float(np.sum(dt))
     t_coll = np.concatenate([[0.0], np.cumsum(dt)])  # (N+1,) at s_0 .. s_N
@@ -379,9 +381,9 @@ def forward_check(
     xs = ca.SX.sym("x", nx + 1)
     us = ca.SX.sym("u", nlp.nu)
     ks = ca.SX.sym("kappa")
-    ms = ca.SX.sym("mu_ref", 4)
-    dxds, sf = nlp.model.dynamics(xs[:nx], us, ks, ms)
-    rhs_fun = ca.Function("forward_rhs", [xs, us, ks, ms], [ca.vertcat(dxds, sf)])
+    ps = ca.SX.sym("p", nlp.n_p)  # the interval's stage parameters
+    dxds, sf = nlp.model.dynamics(xs[:nx], us, ks, nlp.tyre_mu(ps, xs[0]))
+    rhs_fun = ca.Function("forward_rhs", [xs, us, ks, ps], [ca.vertcat(dxds, sf)])
 
     tau = legendre_coefficients()[0]
     offsets = np.append(tau[1:], 1.0) * ds  # collocation points and the interval end
@@ -395,13 +397,13 @@ def forward_check(
         raise InputError(f"restart_every = {restart_every}: give a number of intervals >= 1")
     for k in range(n):
         s0 = float(nlp.s_m[k])
-        u_k, mu_k = u[k], mu_ref[k]
+        u_k, p_k = u[k], params[k]
         if restart_every is not None and k % int(restart_every) == 0:
             z = np.append(parts["x"][k], z[nx])
 
-        def rhs(s: float, zz: np.ndarray, u_k=u_k, mu_k=mu_k) -> np.ndarray:
+        def rhs(s: float, zz: np.ndarray, u_k=u_k, p_k=p_k) -> np.ndarray:
             kappa = float(track.at(s).kappa_radpm)
-            return np.asarray(rhs_fun(zz, u_k, kappa, mu_k)).ravel()
+            return np.asarray(rhs_fun(zz, u_k, kappa, p_k)).ravel()
 
         z_pts[k, 0] = z
         sol = solve_ivp(

@@ -7,7 +7,7 @@ import pytest
 
 from seqlap.collocation import DEGREE, build_nlp, legendre_coefficients
 from seqlap.errors import InputError
-from seqlap.friction import FrictionBasis, FrictionMap, fit_wheel_friction
+from seqlap.friction import CirclePatch, FrictionBasis, FrictionMap, fit_wheel_friction
 from seqlap.guess import initial_guess
 from seqlap.model import build_model
 from seqlap.planner import Planner
@@ -117,3 +117,30 @@ def test_bad_options_are_refused() -> None:
     veh = load_vehicle("devbot")
     nlp = build_nlp(small, build_model(veh, "single_track"))
     assert nlp.n_intervals == small.n_points
+
+
+def test_tyre_friction_modes_agree_on_a_uniform_map_and_differ_on_a_spot(coarse) -> None:
+    track, _, _ = coarse
+    veh = load_vehicle("devbot")
+    model = build_model(veh, "double_track")
+    basis = FrictionBasis(kind="linear")
+    nlps = {m: build_nlp(track, model, "linear", tyre_friction=m) for m in ("reference", "wheel")}
+    ref = nlps["reference"]
+
+    def rows(nlp, friction):
+        fit = fit_wheel_friction(track, veh, friction, basis, n_lo_m=nlp.n_lo_m, n_hi_m=nlp.n_hi_m)
+        params = nlp.parameters(fit)
+        w = initial_guess(nlp, params)
+        w = w + 0.01 * np.random.default_rng(0).standard_normal(w.size)  # off the line
+        return np.asarray(nlp.functions()["g"](w, nlp.flat_parameters(params))).ravel()
+
+    uniform = FrictionMap.constant(0.8)
+    np.testing.assert_allclose(rows(nlps["wheel"], uniform), rows(ref, uniform), atol=1e-9)
+    # a spot beside the reference line: off the line the two modes see other grip
+    k = track.n_points // 2
+    x0 = float(track.x_m[k] + 3.0 * track.normal_left[k, 0])
+    y0 = float(track.y_m[k] + 3.0 * track.normal_left[k, 1])
+    spot = FrictionMap.constant(1.0).patched((CirclePatch(x0, y0, 2.5, 0.3),))
+    assert np.max(np.abs(rows(nlps["wheel"], spot) - rows(ref, spot))) > 1e-6
+    with pytest.raises(InputError, match="tyre friction"):
+        build_nlp(track, model, tyre_friction="sideways")
