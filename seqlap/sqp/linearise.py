@@ -40,11 +40,21 @@ CONVEXIFICATIONS = ("augmented", "clip")
 ACTIVE_LAM = 1e-7
 ACTIVE_GAP = 1e-3
 ACTIVE_BOUND = 1e-9
-#: Augmentation weights tried in turn (times ``rho``) before falling back to clipping.
-RHO_STEPS = (1.0, 10.0, 100.0, 1000.0)
-#: Diagonal shifts tried in turn for each rho (the first is ``min_eig``): the
-#: drive/brake split is a flat direction whose curvature is about -1e-6.
-SHIFT_STEPS = (1e-4, 1e-2)
+#: (factor of ``rho``, diagonal shift) pairs tried in turn by ``augmented`` until the
+#: QP Hessian is positive definite; a shift of None is ``min_eig``.  At a replan's
+#: solution rho = 100 leaves a negative eigenvalue of -0.1 and 1000 suffices, with a
+#: shift of 1e-4 for the drive/brake split (a flat direction of curvature ~-1e-6);
+#: further away the Hessian can be indefinite on the estimated active set (-0.35 at
+#: the second iterate of that replan, for any rho) and the blocks are clipped: going
+#: on to shifts 0.1, 1, 10 instead (inertia correction as in IPOPT) was measured
+#: worse on that replan (not converged in 16 iterations against 10).
+AUGMENT_STEPS = (
+    (1.0, None),
+    (1.0, 1e-4),
+    (10.0, None),
+    (10.0, 1e-4),
+    (10.0, 1e-2),
+)
 
 
 @dataclass(frozen=True)
@@ -307,9 +317,9 @@ class Linearizer:
         the blocks (k, k), (k+1, k+1) and the coupling (k, k+1).  The term added to
         the model is 0.5*rho*|J_A d + r_A|^2 (r_A the residual at the active bound):
         it vanishes on the active set's linearisation, so with the same active set
-        the QP's step and multipliers are the exact-Hessian SQP's.  rho grows through
-        RHO_STEPS until the whole reduced Hessian (with Q_aa) has a Cholesky-type
-        factorisation; if none has, the blocks are clipped instead.
+        the QP's step and multipliers are the exact-Hessian SQP's.  rho and a diagonal
+        shift grow through AUGMENT_STEPS until the whole reduced Hessian (with Q_aa)
+        has a Cholesky-type factorisation; if none has, the blocks are clipped.
 
         Returns:
             (H (N, na, na), C (N, na, na) or None, q, rho, n_negative (-1 if clipped),
@@ -333,13 +343,12 @@ class Linearizer:
         Cs = np.einsum("koa,kob->kab", Jk, Jn)
         s_q = np.einsum("koa,ko->ka", Jk, r) + np.roll(np.einsum("koa,ko->ka", Jn, r), 1, axis=0)
         eye = np.eye(self.na)
-        for step in RHO_STEPS:
-            rho = self.rho * step
+        for factor, shift in AUGMENT_STEPS:
+            rho = self.rho * factor
             C = rho * Cs
-            for shift in (self.min_eig, *SHIFT_STEPS):
-                Hd = H + rho * S + shift * eye
-                if self._positive_definite(Hd, C):
-                    return Hd, C, q + rho * s_q, rho, 0, (act, Jk, Jn, bound)
+            Hd = H + rho * S + (self.min_eig if shift is None else shift) * eye
+            if self._positive_definite(Hd, C):
+                return Hd, C, q + rho * s_q, rho, 0, (act, Jk, Jn, bound)
         Hc, _ = _clip_eigenvalues(H, self.min_eig)
         return Hc, None, q, 0.0, -1, None
 

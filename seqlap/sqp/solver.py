@@ -33,6 +33,14 @@ from seqlap.sqp.qp import QPStructure
 
 log = logging.getLogger(__name__)
 
+#: QP settings the SQP needs beyond the back ends' defaults (user settings override).
+#: Clarabel at 1e-9: the augmented Hessian (rho up to 1000) makes its relative dual
+#: tolerance loose, and the replan stalled at a complementarity of 5e-6 after 9
+#: iterations; at 1e-10 it reaches ``optimal`` in 10.
+QP_DEFAULTS: dict[str, dict[str, Any]] = {
+    "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
+}
+
 
 @dataclass(frozen=True)
 class SQPOptions:
@@ -57,6 +65,10 @@ class SQPOptions:
             on a replan); see :mod:`seqlap.sqp.linearise`.
         rho: first augmentation weight of ``augmented`` (grown x10 up to x1000 until
             the QP Hessian is positive definite).
+        soc_max: second-order corrections tried on a rejected step, each from the
+            last trial point (a second one was measured to be needed in the cold
+            ds = 6 m solve, where the l1 penalty is ~150 and one correction left a
+            violation of 9e-5 that the merit rejected).
         qp_settings: options passed to the QP back end.
         callback: called with each iteration's log record (a dict).
     """
@@ -78,6 +90,7 @@ class SQPOptions:
     min_eig: float = 1e-6
     convexify: str = "augmented"
     rho: float = 100.0
+    soc_max: int = 2
     qp_settings: dict[str, Any] = field(default_factory=dict)
     callback: Callable[[dict[str, Any]], None] | None = None
 
@@ -153,7 +166,8 @@ class SQPSolver:
             self.Q_aa,
             coupled=self.options.convexify == "augmented",
         )
-        self.backend = make_backend(self.options.qp, self.options.qp_settings)
+        settings = {**QP_DEFAULTS.get(self.options.qp, {}), **self.options.qp_settings}
+        self.backend = make_backend(self.options.qp, settings)
         self._values = nlp.stage.map(n)
         self._last_rho = 0.0
         self.build_time_s = time.perf_counter() - t0
@@ -325,31 +339,37 @@ class SQPSolver:
             step_inf = float(np.max(np.abs(d), initial=0.0))
             note = ""
             if ratio < opt.eta and np.isfinite(phi_t):
-                # second-order correction: the rows at the trial point, same model
-                g_soc = lin.g_o + (
-                    g_t[:, lin_.oth_r] - (lin.g_o + np.einsum("koa,ka->ko", lin.J_o, dm))
-                )
-                g_soc -= _next_term(lin_.J_next_o, lin_.next_cols_in_a, dm)
-                # the local rows (condensed out) get their correction in the local
-                # step; it moves the other rows through J_oc
-                de = lin_.local_correction(lin, g_t)
-                g_soc += np.einsum("kol,kl->ko", lin.J_oc, de)
-                q2 = q
-                if lin.aug is not None:
-                    q2 = lin_.augmented_gradient(lin, g_soc).ravel() + (self.Q_aa @ wa)
-                qp2 = self.structure.build(lin.H, q2, lin.J_o, g_soc, lb, ub, nu_pen, lin.C)
-                res2 = self.backend.solve(qp2, res.z, res.y)
-                qp_iter_total += res2.iterations
-                timings["qp"] += res2.time_s
-                if res2.status in ("solved", "inaccurate"):
-                    d2 = res2.z[: self.structure.n_d].reshape(n, na)
-                    w_soc = self._step(w, d2, lin, de)
-                    f_s, g_s = self._values_at(w_soc, P)
-                    phi_s = f_s + nu_pen * float(self._violation(g_s).sum())
+                # second-order corrections: the rows at the last trial point, same model;
+                # the local rows (condensed out) get theirs in the local step (de),
+                # which moves the other rows through J_oc
+                d_j, g_j = dm, g_t
+                de = np.zeros_like(lin.e)
+                z_j, y_j = res.z, res.y
+                for k_soc in range(opt.soc_max):
+                    de_new = de + lin_.local_correction(lin, g_j)
+                    g_soc = g_j[:, lin_.oth_r] - np.einsum("koa,ka->ko", lin.J_o, d_j)
+                    g_soc -= _next_term(lin_.J_next_o, lin_.next_cols_in_a, d_j)
+                    g_soc += np.einsum("kol,kl->ko", lin.J_oc, de_new - de)
+                    de = de_new
+                    q2 = q
+                    if lin.aug is not None:
+                        q2 = lin_.augmented_gradient(lin, g_soc).ravel() + (self.Q_aa @ wa)
+                    qp2 = self.structure.build(lin.H, q2, lin.J_o, g_soc, lb, ub, nu_pen, lin.C)
+                    res2 = self.backend.solve(qp2, z_j, y_j)
+                    qp_iter_total += res2.iterations
+                    timings["qp"] += res2.time_s
+                    if res2.status not in ("solved", "inaccurate"):
+                        break
+                    d_j = res2.z[: self.structure.n_d].reshape(n, na)
+                    z_j, y_j = res2.z, res2.y
+                    w_soc = self._step(w, d_j, lin, de)
+                    f_s, g_j = self._values_at(w_soc, P)
+                    phi_s = f_s + nu_pen * float(self._violation(g_j).sum())
                     ratio_s = (phi0 - phi_s) / pred if pred > 0 else -1.0
                     if ratio_s >= opt.eta:
-                        w_trial, ratio, res, note = w_soc, ratio_s, res2, "soc"
-                        phi_t = phi_s
+                        w_trial, ratio, res, phi_t = w_soc, ratio_s, res2, phi_s
+                        note = "soc" if k_soc == 0 else f"soc{k_soc + 1}"
+                        break
             timings["merit"] += time.perf_counter() - t_m
             accepted = ratio >= opt.eta and np.isfinite(phi_t)
             record = self._record(it, lin.f, kkt, step_inf, radius, res, ratio, note)

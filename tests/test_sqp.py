@@ -1,0 +1,84 @@
+"""The SQP on the example lap at a coarse grid: matches IPOPT's lap time, and a warm
+replan onto a patched friction map converges superlinearly."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from reference.ipopt import IpoptSolver
+from seqlap.collocation import build_nlp
+from seqlap.friction import CirclePatch, FrictionBasis, FrictionMap, fit_wheel_friction
+from seqlap.guess import initial_guess
+from seqlap.model import build_model
+from seqlap.sqp.solver import SQPOptions, SQPSolver
+from seqlap.track import Track
+from seqlap.vehicle import load_vehicle
+
+DS_M = 10.0
+
+
+@pytest.fixture(scope="module")
+def setup():
+    track = Track.example(ds_m=DS_M)
+    veh = load_vehicle("devbot")
+    nlp = build_nlp(track, build_model(veh, "double_track"))
+
+    def params_for(fmap):
+        fit = fit_wheel_friction(
+            track, veh, fmap, FrictionBasis(), n_lo_m=nlp.n_lo_m, n_hi_m=nlp.n_hi_m
+        )
+        return nlp.parameters(fit)
+
+    base = FrictionMap.constant(1.0)
+    params0 = params_for(base)
+    ipopt = IpoptSolver(nlp, compiled=False)
+    ref0 = ipopt.solve(params0, initial_guess(nlp, params0))
+    assert ref0.status == "optimal"
+    k = len(track.s_m) // 3
+    patch = CirclePatch(x_m=float(track.x_m[k]), y_m=float(track.y_m[k]), radius_m=20.0, mu=0.7)
+    params1 = params_for(base.patched((patch,)))
+    ref1 = ipopt.solve(params1, ref0.w, ref0.lam_g)
+    assert ref1.status == "optimal"
+    return nlp, ipopt, params0, ref0, params1, ref1
+
+
+def _sqp(nlp, **kw):
+    return SQPSolver(nlp, SQPOptions(qp="clarabel", **kw))
+
+
+def test_warm_replan_converges_superlinearly_to_ipopt(setup) -> None:
+    nlp, _, _, ref0, params1, ref1 = setup
+    res = _sqp(nlp, max_iter=25).solve(params1, ref0.w, ref0.lam_g)
+    assert res.status == "optimal"
+    # clipping the reduced blocks needed ~50 iterations here (linear, rate ~0.8)
+    assert res.iterations <= 15
+    # IPOPT warm-started from the same point lands in a slightly worse local optimum
+    # (0.015 s at ds = 10 m); the SQP's must be no worse and close
+    lap, lap_ref = nlp.lap_time(res.w, params1), nlp.lap_time(ref1.w, params1)
+    assert lap <= lap_ref + 2e-3
+    assert abs(lap - lap_ref) < 0.05
+    assert max(nlp.violation(res.w, params1)) < 1e-6
+    # the last accepted steps use the augmented (exact) reduced Hessian
+    assert any(h["rho"] > 0 for h in res.history[-3:])
+
+
+def test_qp_pattern_is_fixed_with_coupling(setup) -> None:
+    nlp, _, params0, ref0, _, _ = setup
+    sqp = _sqp(nlp, max_iter=0)
+    st = sqp.structure
+    lam_o = ref0.lam_g.reshape(nlp.n_intervals, -1)[:, sqp.lin.oth_r]
+    lin = sqp.lin.evaluate(ref0.w, params0, lam_o)
+    n, na = nlp.n_intervals, sqp.lin.na
+    z = np.zeros(st.n_d)
+    qp_a = st.build(lin.H, z, lin.J_o, lin.g_o, z - 1, z + 1, 10.0, lin.C)
+    qp_b = st.build(lin.H, z, lin.J_o, lin.g_o, z - 1, z + 1, 10.0, None)
+    assert np.array_equal(qp_a.P.indices, qp_b.P.indices)
+    assert np.array_equal(qp_a.P.indptr, qp_b.P.indptr)
+    if lin.C is not None:
+        # the wrap-around coupling (N-1, 0) is stored in the upper triangle, transposed
+        P = qp_a.P.toarray()
+        P = P + P.T - np.diag(np.diag(P))
+        blk = P[(n - 1) * na : n * na, 0:na]
+        assert np.allclose(blk, lin.C[-1] + sqp.Q_aa.toarray()[(n - 1) * na : n * na, 0:na])
+        assert np.linalg.eigvalsh(P[: st.n_d, : st.n_d])[0] > 0.0
