@@ -50,9 +50,11 @@ def berlin(ds: float, smoothing: float | None = None) -> Track:
     return _TRACKS[key]
 
 
-def solve(track, vehicle="devbot", friction=1.0, model="double_track"):
+def solve(track, vehicle="devbot", friction=1.0, model="double_track", tyre_friction="reference"):
     """One cold IPOPT solve; returns (planner, solution)."""
-    planner = Planner(track, vehicle, friction, model=model, solver="ipopt")
+    planner = Planner(
+        track, vehicle, friction, model=model, solver="ipopt", tyre_friction=tyre_friction
+    )
     return planner, planner.solve()
 
 
@@ -118,11 +120,23 @@ def item3(ds: float, cache: dict) -> None:
         print(f"{name:14s} {_deltas(sol, ref)}")
 
 
-def _spot_report(sol, circle: CirclePatch) -> str:
-    d = np.hypot(sol.x_m - circle.x_m, sol.y_m - circle.y_m) - circle.radius_m
+def _spot_report(sol, circle: CirclePatch, friction) -> str:
+    """How close the wheels come to the spot, and the map's mu under them."""
+    veh = load_vehicle(sol.vehicle)
+    half_f, half_r = 0.5 * veh.track_width_front_m, 0.5 * veh.track_width_rear_m
+    offsets = ((veh.lf_m, half_f), (veh.lf_m, -half_f), (-veh.lr_m, half_r), (-veh.lr_m, -half_r))
+    c, s_ = np.cos(sol.psi_rad), np.sin(sol.psi_rad)
+    gaps, mus = [], []
+    for along, left in offsets:
+        xw = sol.x_m + c * along - s_ * left
+        yw = sol.y_m + s_ * along + c * left
+        gaps.append(np.hypot(xw - circle.x_m, yw - circle.y_m) - circle.radius_m)
+        mus.append(friction.mu(xw, yw))
+    gap = float(np.min(gaps))
+    verdict = "no wheel on the spot" if gap > 0 else "a wheel ON the spot"
     return (
-        f"lowest mu at a wheel {np.min(sol.mu_wheel):.3f}, car centre at least {d.min():.2f} m "
-        f"outside the spot"
+        f"{verdict}: closest wheel {gap:+.2f} m from the spot's edge, lowest map mu under a "
+        f"wheel {float(np.min(mus)):.3f} (fitted {float(np.min(sol.mu_wheel)):.3f})"
     )
 
 
@@ -133,13 +147,18 @@ def item4(ds: float, cache: dict) -> None:
     track = berlin(ds)
     _, before = solve(track, friction=scen.friction)
     print(line(before, "tpamap, before the update"))
-    _, sol = solve(track, friction=scen.friction_updated)
-    print(line(sol, "after the update (mu = 0.1 spot)"))
-    print("   ", _spot_report(sol, circle), "|", _deltas(sol, before))
     zero = CirclePatch(circle.x_m, circle.y_m, circle.radius_m, 0.0)
-    _, sol0 = solve(track, friction=scen.friction.patched((zero,)))
-    print(line(sol0, "same spot at mu = 0"))
-    print("   ", _spot_report(sol0, circle), "|", _deltas(sol0, before))
+    cases = (
+        ("mu = 0.1 spot", scen.friction_updated),
+        ("mu = 0 spot", scen.friction.patched((zero,))),
+    )
+    for mode in ("reference", "wheel"):
+        print(f"tyre friction: {mode}")
+        for label, friction in cases:
+            _, sol = solve(track, friction=friction, tyre_friction=mode)
+            print(line(sol, f"  {label}"))
+            if sol.status in ("optimal", "acceptable"):
+                print("     ", _spot_report(sol, circle, friction), "|", _deltas(sol, before))
 
 
 def item5(ds: float, cache: dict, quick: bool) -> None:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from seqlap.collocation import CollocationNLP
+from seqlap.collocation import DEGREE, CollocationNLP
 
 #: Share of the friction circle the guess assumes usable (the degressive tyre and
 #: the load transfer take the rest).
@@ -154,6 +154,68 @@ def _steady_states(model, v, kappa, dvds, domds, mu_ref):
     return np.asarray(u).T, np.asarray(omega).ravel(), z[1]
 
 
+#: The guess leaves the reference line where some offset has at least this much more
+#: grip (minimum over the wheels of the fitted mu) than the line itself.
+AVOID_GAIN = 0.25
+#: ... starting and ending this far [m] before and after such a place, blended with a
+#: Gaussian of this standard deviation [m].
+AVOID_LEAD_M = 25.0
+AVOID_BLEND_M = 6.0
+#: Offsets tried across the drivable width.
+AVOID_CANDIDATES = 41
+
+
+def wheel_mu(nlp: CollocationNLP, params: np.ndarray, n_m: np.ndarray) -> np.ndarray:
+    """Fitted friction (N, K, 4) of each wheel for offsets ``n_m`` (N, K) [m]."""
+    d, nc = DEGREE, nlp.friction.n_coeffs
+    coeffs = params[:, d + 5 : d + 5 + 4 * nc].reshape(-1, 4, nc)
+    if nlp.friction.kind == "linear":
+        basis = np.stack([np.ones_like(n_m), n_m], axis=-1)  # (N, K, 2)
+    else:
+        centres = params[:, d + 5 + 4 * nc : d + 5 + 5 * nc]
+        sigma = params[:, -1]
+        basis = np.exp(
+            -((n_m[:, :, None] - centres[:, None, :]) ** 2) / (2.0 * sigma[:, None, None] ** 2)
+        )
+    return np.einsum("kjc,kwc->kjw", basis, coeffs)
+
+
+def lateral_offset(nlp: CollocationNLP, params: np.ndarray) -> np.ndarray:
+    """Offset n [m] (N,) of the guess: 0, except around low-friction spots.
+
+    Where an offset across the drivable width gives all four wheels at least
+    :data:`AVOID_GAIN` more fitted mu than the reference line, the guess moves to the
+    nearest such offset of highest grip, from :data:`AVOID_LEAD_M` before to after
+    the place, blended in smoothly; a solver started on an oil spot tends to stay
+    on it (a mu = 0 spot makes such a start infeasible).
+    """
+    n_lo, n_hi = nlp.n_lo_m, nlp.n_hi_m
+    frac = np.linspace(0.0, 1.0, AVOID_CANDIDATES)
+    cand = n_lo[:, None] + frac[None, :] * (n_hi - n_lo)[:, None]  # (N, K)
+    zero = np.clip(0.0, n_lo, n_hi)
+    grip = wheel_mu(nlp, params, cand).min(axis=2)  # (N, K)
+    grip0 = wheel_mu(nlp, params, zero[:, None]).min(axis=2)[:, 0]
+    best = grip.max(axis=1)
+    bad = best - grip0 >= AVOID_GAIN
+    if not np.any(bad):
+        return zero
+    # nearest offset whose grip is within the gain of the best
+    good = grip >= best[:, None] - 0.5 * AVOID_GAIN
+    dist = np.where(good, np.abs(cand - zero[:, None]), np.inf)
+    target = cand[np.arange(cand.shape[0]), np.argmin(dist, axis=1)]
+    # hold the target over the spot and the lead-in / lead-out, then blend
+    lead = int(np.ceil(AVOID_LEAD_M / nlp.ds_m))
+    offset = np.where(bad, target, 0.0)
+    weight = bad.astype(float)
+    for shift in range(1, lead + 1):
+        for sgn in (-1, 1):
+            nb = np.roll(bad, sgn * shift)
+            take = nb & (weight == 0.0)
+            offset = np.where(take, np.roll(offset, sgn * shift), offset)
+            weight = np.where(take, 1.0, weight)
+    return np.clip(_smoothed(offset, AVOID_BLEND_M / nlp.ds_m), n_lo, n_hi)
+
+
 def initial_guess(nlp: CollocationNLP, params: np.ndarray) -> np.ndarray:
     """Scaled variable vector (N*n_blk,) of a quasi-steady lap on the reference line.
 
@@ -203,6 +265,9 @@ def initial_guess(nlp: CollocationNLP, params: np.ndarray) -> np.ndarray:
                 k1 = (k + 1) % n
                 col[k] = min(max(col[k], col[k1] - hi * dt[k]), col[k1] - lo * dt[k])
         u[:, i] = np.clip(col, model.u_lower[i], model.u_upper[i])
-    n_mid = np.clip(0.0, nlp.n_lo_m, nlp.n_hi_m)
-    x = np.column_stack([n_mid, np.zeros_like(v), v, beta, omega])
+    n_off = lateral_offset(nlp, params)
+    # heading relative to the line that follows the offset: dn/ds = (1 - n kappa) tan(xi)
+    dnds = (np.roll(n_off, -1) - np.roll(n_off, 1)) / (2.0 * ds)
+    xi = np.arctan(dnds / np.maximum(1.0 - n_off * kappa, 0.1))
+    x = np.column_stack([n_off, xi, v, beta, omega])
     return np.clip(nlp.pack(x, u), nlp.lbw, nlp.ubw)
