@@ -199,10 +199,35 @@ def lateral_offset(nlp: CollocationNLP, params: np.ndarray) -> np.ndarray:
     bad = best - grip0 >= AVOID_GAIN
     if not np.any(bad):
         return zero
-    # nearest offset whose grip is within the gain of the best
+    # nearest offset whose grip is within the gain of the best, on one side of the
+    # line for each stretch of bad grid points (so that the guess does not cross)
     good = grip >= best[:, None] - 0.5 * AVOID_GAIN
-    dist = np.where(good, np.abs(cand - zero[:, None]), np.inf)
-    target = cand[np.arange(cand.shape[0]), np.argmin(dist, axis=1)]
+    rel = cand - zero[:, None]
+    target = zero.copy()
+    rows = np.arange(cand.shape[0])
+    for run in _runs(bad):
+        options = []
+        for side in (1.0, -1.0):
+            dist = np.where(good[run] & (side * rel[run] >= 0.0), np.abs(rel[run]), np.inf)
+            pick = np.argmin(dist, axis=1)
+            missing = int(np.sum(~np.isfinite(dist[np.arange(run.size), pick])))
+            options.append(
+                (
+                    missing,
+                    float(
+                        np.mean(
+                            np.where(
+                                np.isfinite(dist[np.arange(run.size), pick]),
+                                dist[np.arange(run.size), pick],
+                                0.0,
+                            )
+                        )
+                    ),
+                    pick,
+                )
+            )
+        _, _, pick = min(options, key=lambda o: (o[0], o[1]))
+        target[run] = cand[rows[run], pick]
     # hold the target over the spot and the lead-in / lead-out, then blend
     lead = int(np.ceil(AVOID_LEAD_M / nlp.ds_m))
     offset = np.where(bad, target, 0.0)
@@ -214,6 +239,25 @@ def lateral_offset(nlp: CollocationNLP, params: np.ndarray) -> np.ndarray:
             offset = np.where(take, np.roll(offset, sgn * shift), offset)
             weight = np.where(take, 1.0, weight)
     return np.clip(_smoothed(offset, AVOID_BLEND_M / nlp.ds_m), n_lo, n_hi)
+
+
+def _runs(mask: np.ndarray) -> list[np.ndarray]:
+    """Index arrays of the stretches of True in a periodic mask (N,)."""
+    n = mask.size
+    if mask.all():
+        return [np.arange(n)]
+    start = int(np.argmin(mask))  # a False entry: no stretch wraps past it
+    order = (start + np.arange(n)) % n
+    runs, current = [], []
+    for k in order:
+        if mask[k]:
+            current.append(k)
+        elif current:
+            runs.append(np.array(current))
+            current = []
+    if current:
+        runs.append(np.array(current))
+    return runs
 
 
 def initial_guess(nlp: CollocationNLP, params: np.ndarray) -> np.ndarray:
