@@ -1,0 +1,102 @@
+"""Many local friction updates in a row, each replanned from the previous plan.
+
+Berlin (or ``--track``), ``devbot``, double track.  The first plan is a cold solve on
+mu = 1.  Then ``--updates`` random circles arrive one after the other (centre
+uniform on the track surface, radius 3..15 m, mu uniform in 0.3..1.2), each applied on
+top of the map so far and replanned warm from the previous plan with ``--solver``.
+Every ``--check-every``-th update is also solved cold with IPOPT, and the lap-time
+difference to the warm replan is reported (goal: within 0.01 s).
+
+Prints one line per update and the distribution of replan times (update to
+solution: patching, refitting and solving).  Seeded (``--seed``), so a run can be
+repeated.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from seqlap.friction import CirclePatch
+from seqlap.planner import Planner
+from seqlap.track import Track
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def random_patch(track: Track, rng: np.random.Generator) -> CirclePatch:
+    """A circle centred somewhere on the drivable surface."""
+    k = int(rng.integers(track.n_points))
+    n = rng.uniform(-track.width_right_m[k], track.width_left_m[k])
+    x = track.x_m[k] + n * track.normal_left[k, 0]
+    y = track.y_m[k] + n * track.normal_left[k, 1]
+    return CirclePatch(
+        float(x), float(y), float(rng.uniform(3.0, 15.0)), float(rng.uniform(0.3, 1.2))
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--track", default=str(DATA / "tracks" / "berlin_2018.csv"))
+    parser.add_argument("--ds", type=float, default=3.0)
+    parser.add_argument("--updates", type=int, default=50)
+    parser.add_argument("--solver", default="ipopt", choices=["ipopt", "sqp"])
+    parser.add_argument("--qp", default="clarabel")
+    parser.add_argument("--check-every", type=int, default=10)
+    parser.add_argument("--seed", type=int, default=2026)
+    parser.add_argument("--tyre-friction", default="reference", choices=["reference", "wheel"])
+    args = parser.parse_args(argv)
+    if not Path(args.track).is_file():
+        print(f"random_updates: {args.track} not found", file=sys.stderr)
+        return 2
+    track = Track.from_csv(args.track, ds_m=args.ds)
+    rng = np.random.default_rng(args.seed)
+    planner = Planner(
+        track, "devbot", 1.0, solver=args.solver, qp=args.qp, tyre_friction=args.tyre_friction
+    )
+    checker = Planner(track, "devbot", 1.0, solver="ipopt", tyre_friction=args.tyre_friction)
+    first = planner.solve()
+    print(f"first plan: {first.status}, lap {first.lap_time_s:.3f} s, {first.solve_time_s:.1f} s")
+    if first.status not in ("optimal", "acceptable"):
+        return 1
+    times, failures, gaps = [], 0, []
+    for i in range(1, args.updates + 1):
+        patch = random_patch(track, rng)
+        sol = planner.replan([patch])
+        t = float(sol.stats["total_time_s"])
+        times.append(t)
+        ok = sol.status in ("optimal", "acceptable")
+        failures += not ok
+        line = (
+            f"{i:3d} circle ({patch.x_m:7.1f}, {patch.y_m:7.1f}) r {patch.radius_m:4.1f} m "
+            f"mu {patch.mu:.2f}: {sol.status:14s} lap {sol.lap_time_s:8.3f} s "
+            f"{sol.iterations:4d} it {t:6.2f} s"
+        )
+        if args.check_every > 0 and i % args.check_every == 0:
+            cold = checker.replan(planner.friction, cold=True)
+            gap = sol.lap_time_s - cold.lap_time_s
+            gaps.append(gap)
+            line += f" | cold IPOPT {cold.status} {cold.lap_time_s:.3f} s, warm - cold {gap:+.4f} s"
+        print(line, flush=True)
+    q = np.percentile(times, [50, 90, 100])
+    print(
+        f"\n{args.updates} updates, solver {args.solver}"
+        + (f"/{args.qp}" if args.solver == "sqp" else "")
+        + f": failures {failures}; replan time median {q[0]:.2f} s, p90 {q[1]:.2f} s, "
+        f"max {q[2]:.2f} s, mean {statistics.mean(times):.2f} s"
+    )
+    if gaps:
+        print(
+            f"cold IPOPT checks: {len(gaps)}; warm - cold lap time: "
+            + ", ".join(f"{g:+.4f}" for g in gaps)
+            + f" s; within 0.01 s: {sum(abs(g) <= 0.01 for g in gaps)}/{len(gaps)}"
+        )
+    return 0 if failures == 0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
