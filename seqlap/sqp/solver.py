@@ -69,6 +69,8 @@ class SQPOptions:
             last trial point (a second one was measured to be needed in the cold
             ds = 6 m solve, where the l1 penalty is ~150 and one correction left a
             violation of 9e-5 that the merit rejected).
+        penalty_decrease: let the l1 weight come down (halving) when it is more than
+            4x what the multipliers need.
         qp_settings: options passed to the QP back end.
         callback: called with each iteration's log record (a dict).
     """
@@ -91,6 +93,7 @@ class SQPOptions:
     convexify: str = "augmented"
     rho: float = 100.0
     soc_max: int = 2
+    penalty_decrease: bool = True
     qp_settings: dict[str, Any] = field(default_factory=dict)
     callback: Callable[[dict[str, Any]], None] | None = None
 
@@ -374,6 +377,7 @@ class SQPSolver:
             accepted = ratio >= opt.eta and np.isfinite(phi_t)
             record = self._record(it, lin.f, kkt, step_inf, radius, res, ratio, note)
             record["penalty"] = nu_pen
+            record["pred"], record["ared"] = pred, ared
             record["accepted"] = bool(accepted)
             history.append(record)
             self._emit(record)
@@ -413,7 +417,8 @@ class SQPSolver:
         )
 
     def _penalty(self, nu: float, lam_o: np.ndarray, lam_local: np.ndarray) -> float:
-        """l1 penalty weight: above twice the largest multiplier, never decreasing.
+        """l1 penalty weight: above twice the largest multiplier; with
+        ``penalty_decrease`` halved while it exceeds four times that.
 
         Multipliers of rows the last QP left elastic sit at the old weight (a slack's
         dual is nu - |y| >= 0); they say nothing about the true multiplier and are
@@ -424,7 +429,13 @@ class SQPSolver:
         free = np.abs(lam_o)
         free = free[free < 0.9 * nu]
         lam_max = max(np.max(free, initial=0.0), np.max(np.abs(lam_local), initial=0.0))
-        return min(max(nu, 2.0 * lam_max + 1.0), self.options.penalty_max)
+        target = 2.0 * lam_max + 1.0
+        if self.options.penalty_decrease and target < 0.25 * nu:
+            # halve towards the multipliers: a weight left large by early estimates
+            # makes the merit measure feasibility only (cold ds = 6 m: 150 against
+            # multipliers of 5) and rejects good steps on second-order violations
+            return max(target, 0.5 * nu)
+        return min(max(nu, target), self.options.penalty_max)
 
     def _final_status(self, kkt: dict[str, float], radius: float) -> str:
         opt = self.options
