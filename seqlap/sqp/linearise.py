@@ -12,9 +12,26 @@ linearisation is:
 4. condensing: the linearised local equalities give dl = e + E da, substituted into
    the other rows and the quadratic model, leaving a QP in the reduced block
    variables a_k = (X_k, U_k without Gamma_y) only;
-5. convexification of each reduced Hessian block by clipping its eigenvalues at
-   ``min_eig`` (measured on a replan: clipping converges at rate ~0.67 per iteration
-   where mirroring, max(|lambda|, eps), gave ~0.81).
+5. convexification (``convexify``):
+
+   * ``augmented`` (default): the exact reduced Hessian plus rho*J_A'J_A of the
+     estimated active set (continuity rows, active inequality rows, variables at a
+     bound), which couples neighbouring intervals (P block-tridiagonal, cyclic), and
+     a small diagonal shift; rho and the shift grow until the whole QP Hessian has
+     an LDL' factorisation with positive pivots, else the blocks are clipped.  On
+     the null space of the active constraints the QP then has the true curvature,
+     so the SQP converges superlinearly: a warm replan of the example (ds = 6 m)
+     reaches ``optimal`` in 10 iterations where clipping needed ~50 (rate ~0.8).
+     Measured cause: on that null space the exact Hessian is positive definite
+     (apart from ~40 flat drive/brake-split directions), but clipping the blocks
+     raised the curvature of the slowest mode (a lateral shift of the line over
+     ~15 intervals) about five-fold (generalised eigenvalue 0.21: rate 0.79).
+     The continuity rows matter: the same term on the one-interval rows alone did
+     not help (measured at rho = 10, 30, 100), nor did a Riccati-type
+     convexification along the dynamics (the control blocks are indefinite
+     without the path constraints), so both were removed.
+   * ``clip``: each block's eigenvalues clipped at ``min_eig`` on its own
+     (mirroring, max(|lambda|, eps), was measured slower: rate ~0.81 against ~0.67).
 
 Everything here is batched over intervals with numpy; no Python loop over k.
 """

@@ -11,7 +11,13 @@ Each iteration (see :mod:`seqlap.sqp.linearise` for the linearisation):
    reduced step), always feasible thanks to l1-penalised slacks.
 4. Evaluate the merit phi = f + nu*||violation||_1 at the trial point; accept when
    the actual reduction is at least eta times the QP's predicted reduction; update
-   the radius from that ratio; a rejected step gets one second-order correction.
+   the radius from that ratio; a rejected step gets up to ``soc_max``
+   second-order corrections, which also correct the condensed local rows
+   (collocation): without that, the augmented (Newton) steps of a replan were
+   rejected for the collocation rows' second-order error and the radius cycled
+   (measured: no convergence in 20 iterations; with it, 10).  With ``augmented``
+   the predicted reduction uses the exact model, not the augmented one (which
+   credits 0.5*rho*|r_A|^2).
 
 The multipliers follow IPOPT's sign convention: grad f + J'lam_g + lam_x = 0.
 """
