@@ -81,7 +81,7 @@ class SQPOptions:
         callback: called with each iteration's log record (a dict).
     """
 
-    qp: str = "osqp"
+    qp: str = "clarabel"
     max_iter: int = 150
     tol_primal: float = 1e-6
     tol_dual: float = 1e-6
