@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from seqlap.friction import CirclePatch, load_friction_files, load_scenario
+from seqlap.friction import CirclePatch, FrictionBasis, load_friction_files, load_scenario
 from seqlap.planner import Planner
 from seqlap.solution import forward_check
 from seqlap.track import Track
@@ -50,10 +50,23 @@ def berlin(ds: float, smoothing: float | None = None) -> Track:
     return _TRACKS[key]
 
 
-def solve(track, vehicle="devbot", friction=1.0, model="double_track", tyre_friction="reference"):
+def solve(
+    track,
+    vehicle="devbot",
+    friction=1.0,
+    model="double_track",
+    tyre_friction="reference",
+    erode_m=0.0,
+):
     """One cold IPOPT solve; returns (planner, solution)."""
     planner = Planner(
-        track, vehicle, friction, model=model, solver="ipopt", tyre_friction=tyre_friction
+        track,
+        vehicle,
+        friction,
+        model=model,
+        solver="ipopt",
+        tyre_friction=tyre_friction,
+        basis=FrictionBasis(erode_m=erode_m),
     )
     return planner, planner.solve()
 
@@ -152,10 +165,11 @@ def item4(ds: float, cache: dict) -> None:
         ("mu = 0.1 spot", scen.friction_updated),
         ("mu = 0 spot", scen.friction.patched((zero,))),
     )
-    for mode in ("reference", "wheel"):
-        print(f"tyre friction: {mode}")
+    # the paper's formulation; then per-wheel tyre friction with a fit eroded by 1 m
+    for mode, erode in (("reference", 0.0), ("wheel", 1.0)):
+        print(f"tyre friction: {mode}, friction fit eroded by {erode:g} m")
         for label, friction in cases:
-            _, sol = solve(track, friction=friction, tyre_friction=mode)
+            _, sol = solve(track, friction=friction, tyre_friction=mode, erode_m=erode)
             print(line(sol, f"  {label}"))
             if sol.status in ("optimal", "acceptable"):
                 print("     ", _spot_report(sol, circle, friction), "|", _deltas(sol, before))

@@ -58,6 +58,14 @@ def _add_problem_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default="double_track", choices=list(MODELS), help="vehicle model")
     p.add_argument("--tyres", default="extended", choices=list(TYRE_MODELS), help="tyre model")
     p.add_argument(
+        "--friction-erode",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="fit each wheel's friction to the minimum within +-M metres across the track "
+        "(keeps the smooth fit off the edges of low-friction patches; default 0)",
+    )
+    p.add_argument(
         "--tyre-friction",
         default="reference",
         choices=list(TYRE_FRICTION),
@@ -233,6 +241,7 @@ def _progress(args: argparse.Namespace):
 
 
 def _make_planner(args: argparse.Namespace, track_path: str | None, friction: Any):
+    from seqlap.friction import FrictionBasis
     from seqlap.planner import Planner
     from seqlap.vehicle import load_vehicle
 
@@ -262,6 +271,7 @@ def _make_planner(args: argparse.Namespace, track_path: str | None, friction: An
         tyres=args.tyres,
         solver_options=options,
         tyre_friction=args.tyre_friction,
+        basis=FrictionBasis(erode_m=args.friction_erode),
     )
 
 

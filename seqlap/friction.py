@@ -825,6 +825,11 @@ class FrictionBasis:
             map it leaves errors of 0.03 there, worse than a straight line), while
             1.5 spacings fits Berlin's varmue maps better than a line and keeps the
             normal equations well conditioned (coefficients stay below about 10).
+        erode_m: before fitting, each wheel's samples across the width are replaced
+            by their minimum within +-``erode_m`` (m) in n, a 1-D erosion, so that the
+            smooth fit errs on the safe side at the edge of a low-friction patch
+            instead of smearing grip into it (the Gaussian fit cannot follow a step);
+            0 (the default, the paper's fit) leaves the samples as they are.
     """
 
     kind: str = "gaussian"
@@ -832,6 +837,7 @@ class FrictionBasis:
     sigma_m: float | None = None
     dn_m: float = 0.1
     sigma_scale: float = 1.5
+    erode_m: float = 0.0
 
     def __post_init__(self) -> None:
         if self.kind not in ("gaussian", "linear"):
@@ -848,6 +854,8 @@ class FrictionBasis:
             raise InputError(f"sigma_scale must be a finite number > 0, got {self.sigma_scale!r}")
         if not (_is_number(self.dn_m) and 0 < self.dn_m < math.inf):
             raise InputError(f"dn_m must be a finite number > 0 (metres), got {self.dn_m!r}")
+        if not (_is_number(self.erode_m) and 0 <= self.erode_m < math.inf):
+            raise InputError(f"erode_m must be a finite number >= 0 (metres), got {self.erode_m!r}")
 
     @property
     def n_coeffs(self) -> int:
@@ -964,6 +972,20 @@ def _fit_range(
     return n_lo, n_hi
 
 
+def _erode(samples: np.ndarray, step_m: np.ndarray, erode_m: float) -> np.ndarray:
+    """Minimum of (N, M, 4) samples over +-erode_m along axis 1 (steps (N,) in m)."""
+    from scipy.ndimage import minimum_filter1d
+
+    half = np.ceil(erode_m / np.maximum(step_m, 1e-12) - 1e-9).astype(int)
+    out = samples.copy()
+    for h in np.unique(half):
+        if h <= 0:
+            continue
+        rows = half == h
+        out[rows] = minimum_filter1d(samples[rows], size=2 * int(h) + 1, axis=1, mode="nearest")
+    return out
+
+
 def fit_wheel_friction(
     track: Any,
     vehicle: Any,
@@ -1002,6 +1024,8 @@ def fit_wheel_friction(
     n_samples = max(math.ceil(float(width.max()) / basis.dn_m - 1e-9) + 1, basis.n_coeffs + 1)
     n = n_lo[:, None] + width[:, None] * np.linspace(0.0, 1.0, n_samples)
     samples = friction_map.mu(*_wheel_positions(track, vehicle, n))  # (N, M, 4)
+    if basis.erode_m > 0.0:
+        samples = _erode(samples, width / (n_samples - 1), basis.erode_m)
     mu_ref = friction_map.mu(*_wheel_positions(track, vehicle, np.zeros((n_points, 1))))[:, 0]
 
     mid = 0.5 * (n_lo + n_hi)

@@ -662,3 +662,32 @@ def test_berlin_fit_covers_the_drivable_width(shared_data):
     assert np.all(gauss.rms_error < linear.rms_error)
     assert np.all(gauss.rms_error < 3e-3)
     assert np.all((gauss.mu_ref >= 0.89) & (gauss.mu_ref <= 1.09))
+
+
+def test_eroded_fit_keeps_grip_off_the_edge_of_a_patch() -> None:
+    from seqlap.friction import CirclePatch, FrictionBasis, FrictionMap, fit_wheel_friction
+    from seqlap.track import Track
+    from seqlap.vehicle import load_vehicle
+
+    track = Track.example(ds_m=3.0)
+    veh = load_vehicle("devbot")
+    k = track.n_points // 2
+    spot = CirclePatch(float(track.x_m[k]), float(track.y_m[k]), 3.0, 0.1)
+    fmap = FrictionMap.constant(1.0).patched((spot,))
+    n_lo, n_hi = track.lateral_bounds(veh.half_width_m)
+
+    def fitted(erode_m: float) -> np.ndarray:
+        fit = fit_wheel_friction(
+            track, veh, fmap, FrictionBasis(erode_m=erode_m), n_lo_m=n_lo, n_hi_m=n_hi
+        )
+        grid = np.linspace(n_lo[k], n_hi[k], 81)
+        return np.array([fit.mu(np.full(track.n_points, v))[k] for v in grid])  # (81, 4)
+
+    plain, eroded = fitted(0.0), fitted(1.0)
+    assert np.mean(eroded) < np.mean(plain) - 0.01  # erosion only takes grip away
+    low_plain, low_eroded = plain < 0.55, eroded < 0.55
+    assert low_plain.any()
+    assert np.all(low_eroded[low_plain])  # where the plain fit is low, so is the eroded
+    assert low_eroded.sum() > low_plain.sum()  # and the low region is wider
+    with pytest.raises(InputError, match="erode_m"):
+        FrictionBasis(erode_m=-1.0)
