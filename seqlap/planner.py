@@ -254,6 +254,27 @@ class Planner:
                 "window": {"s_start_m": win.s_start_m, "length_m": win.length_m, "m": win.m},
             }
         )
+        return self._solution(params, w, res, lam_g, stats)
+
+    def _run(self, params, w0, lam, *, fit_time_s: float, t_start: float) -> Solution:
+        if self.solver_name == "sqp":
+            res = self._solver.solve(params, w0, lam)
+            lam_g = res.lam_g
+            stats = {"kkt": res.kkt, "qp_iterations": res.qp_iterations, "timings": res.timings}
+            stats["history"] = res.history
+        else:
+            lam_x = None
+            if lam is not None and self._last is not None:
+                lam_x = self._last.stats.get("lam_x")
+            res = self._solver.solve(params, w0, lam, lam_x)
+            lam_g = res.lam_g
+            stats = {"return_status": res.return_status, "lam_x": res.lam_x}
+        total = time.perf_counter() - t_start
+        stats.update({"fit_time_s": fit_time_s, "total_time_s": total})
+        return self._solution(params, res.w, res, lam_g, stats)
+
+    def _solution(self, params, w, res, lam_g, stats: dict[str, Any]) -> Solution:
+        """The immutable Solution of a solver result ``res`` at the lap's primal ``w``."""
         return make_solution(
             self.nlp,
             params,
@@ -264,38 +285,6 @@ class Planner:
             solver=self.solver_name,
             qp=self.qp_name,
             iterations=res.iterations,
-            solve_time_s=res.solve_time_s,
-            build_time_s=self.build_time_s,
-            lam_g=lam_g,
-            stats=stats,
-            vehicle_name=self.vehicle.name,
-        )
-
-    def _run(self, params, w0, lam, *, fit_time_s: float, t_start: float) -> Solution:
-        if self.solver_name == "sqp":
-            res = self._solver.solve(params, w0, lam)
-            iterations, lam_g = res.iterations, res.lam_g
-            stats = {"kkt": res.kkt, "qp_iterations": res.qp_iterations, "timings": res.timings}
-            stats["history"] = res.history
-        else:
-            lam_x = None
-            if lam is not None and self._last is not None:
-                lam_x = self._last.stats.get("lam_x")
-            res = self._solver.solve(params, w0, lam, lam_x)
-            iterations, lam_g = res.iterations, res.lam_g
-            stats = {"return_status": res.return_status, "lam_x": res.lam_x}
-        total = time.perf_counter() - t_start
-        stats.update({"fit_time_s": fit_time_s, "total_time_s": total})
-        return make_solution(
-            self.nlp,
-            params,
-            res.w,
-            track=self.track,
-            friction=self._fit_result,
-            status=res.status,
-            solver=self.solver_name,
-            qp=self.qp_name,
-            iterations=iterations,
             solve_time_s=res.solve_time_s,
             build_time_s=self.build_time_s,
             lam_g=lam_g,
