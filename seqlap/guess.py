@@ -309,7 +309,14 @@ def initial_guess(nlp: CollocationNLP, params: np.ndarray) -> np.ndarray:
                 k1 = (k + 1) % n
                 col[k] = min(max(col[k], col[k1] - hi * dt[k]), col[k1] - lo * dt[k])
         u[:, i] = np.clip(col, model.u_lower[i], model.u_upper[i])
-    n_off = lateral_offset(nlp, params)
+    # around low-grip spots only where the tyre force sees the wheels' grip: with the
+    # paper's mu along the reference line a spot on the line takes the grip away across
+    # the whole width, and a detour only lengthened the lap (measured on Berlin's oil
+    # spot at mu = 0.1: 91.92 s with the detour against 89.09 s without)
+    if nlp.tyre_friction == "wheel":
+        n_off = lateral_offset(nlp, params)
+    else:
+        n_off = np.clip(0.0, nlp.n_lo_m, nlp.n_hi_m)
     # heading relative to the line that follows the offset: dn/ds = (1 - n kappa) tan(xi)
     dnds = (np.roll(n_off, -1) - np.roll(n_off, 1)) / (2.0 * ds)
     xi = np.arctan(dnds / np.maximum(1.0 - n_off * kappa, 0.1))
