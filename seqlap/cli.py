@@ -72,9 +72,17 @@ def _add_problem_arguments(p: argparse.ArgumentParser) -> None:
         help="mu in the lateral tyre force: along the reference line (paper) or per wheel",
     )
     p.add_argument("--ds", type=float, default=None, help="grid step in metres (default 3.0)")
-    p.add_argument("--solver", default=DEFAULT_SOLVER, choices=list(SOLVERS), help="NLP solver")
     p.add_argument(
-        "--qp", default=DEFAULT_QP, choices=list(QP_BACKENDS), help="QP back end of the SQP"
+        "--solver",
+        default=DEFAULT_SOLVER,
+        choices=list(SOLVERS),
+        help=f"NLP solver (default {DEFAULT_SOLVER})",
+    )
+    p.add_argument(
+        "--qp",
+        default=DEFAULT_QP,
+        choices=list(QP_BACKENDS),
+        help=f"QP back end of the SQP (default {DEFAULT_QP})",
     )
     p.add_argument("--summary", metavar="PATH|-", help="write the JSON summary here")
     p.add_argument(
