@@ -153,6 +153,10 @@ def _cmd_replan(args: argparse.Namespace) -> int:
     from seqlap.friction import load_scenario
 
     scenario = load_scenario(args.scenario)
+    if args.window is not None and args.cold:
+        raise InputError("--window and --cold exclude each other: a window starts from the plan")
+    if args.window is not None and args.solver == "sqp":
+        raise InputError("--window runs on the IPOPT reference for now: add --solver ipopt")
     if args.vehicle is None:
         args.vehicle = scenario.vehicle
     planner = _make_planner(args, str(scenario.track_path), scenario.friction)
@@ -166,10 +170,6 @@ def _cmd_replan(args: argparse.Namespace) -> int:
         )
     friction_before = planner.friction
     if first.status in ("optimal", "acceptable"):
-        if args.window is not None and args.cold:
-            raise InputError(
-                "--window and --cold exclude each other: a window starts from the plan"
-            )
         window = tuple(args.window) if args.window is not None else None
         with _solver_output():
             sol = planner.replan(list(scenario.update), cold=args.cold, window=window)
