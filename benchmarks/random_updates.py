@@ -1,9 +1,10 @@
 """Many local friction updates in a row, each replanned from the previous plan.
 
-Berlin (or ``--track``), ``devbot``, double track.  The first plan is a cold solve on
-mu = 1.  Then ``--updates`` random circles arrive one after the other (centre
-uniform on the track surface, radius 3..15 m, mu uniform in 0.3..1.2), each applied on
-top of the map so far and replanned warm from the previous plan with ``--solver``.
+Berlin (or ``--track``), ``devbot``, double track.  The first plan is a cold IPOPT
+solve on mu = 1, adopted by the replanner.  Then ``--updates`` random circles arrive
+one after the other (centre uniform on the track surface, radius 3..15 m, mu uniform
+in 0.3..1.2), each applied on top of the map so far and replanned warm from the
+previous plan with ``--solver``.
 Every ``--check-every``-th update is also solved cold with IPOPT, and the lap-time
 difference to the warm replan is reported (goal: within 0.01 s).
 
@@ -59,7 +60,9 @@ def main(argv: list[str] | None = None) -> int:
         track, "devbot", 1.0, solver=args.solver, qp=args.qp, tyre_friction=args.tyre_friction
     )
     checker = Planner(track, "devbot", 1.0, solver="ipopt", tyre_friction=args.tyre_friction)
-    first = planner.solve()
+    # the first plan is a cold IPOPT solve, handed to the replanner
+    first = checker.solve()
+    planner.adopt(first)
     print(f"first plan: {first.status}, lap {first.lap_time_s:.3f} s, {first.solve_time_s:.1f} s")
     if first.status not in ("optimal", "acceptable"):
         return 1

@@ -140,6 +140,28 @@ class Planner:
             self._last = sol
             return sol
 
+    def adopt(self, solution: Solution) -> None:
+        """Make ``solution`` the current plan that the next replan warm-starts from.
+
+        For instance a plan solved by another Planner on the same track, vehicle,
+        model and grid (a cold IPOPT solve handed to an SQP replanner).  The
+        friction stays this planner's own: pass the map the solution was made with
+        as ``friction`` when building it.
+
+        Raises:
+            InputError: the solution does not belong to this planner's NLP.
+        """
+        if not isinstance(solution, Solution):
+            raise InputError(f"adopt() takes a Solution, got {type(solution).__name__}")
+        with self._lock:
+            if solution.w.shape != (self.nlp.n_w,) or solution.model != self.model.name:
+                raise InputError(
+                    f"the solution ({solution.track_name}, {solution.model}, "
+                    f"{solution.w.size} variables) does not fit this planner's NLP "
+                    f"({self.track.name}, {self.model.name}, {self.nlp.n_w} variables)"
+                )
+            self._last = solution
+
     def replan(
         self,
         friction: FrictionMap | float | Sequence[Any] | None = None,
