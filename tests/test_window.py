@@ -51,3 +51,15 @@ def test_window_needs_a_plan_and_a_sane_length(planned) -> None:
     fresh = Planner(Track.example(ds_m=10.0), "devbot", 1.0, solver="ipopt")
     with pytest.raises(InputError, match="solve"):
         fresh.replan(1.0, window=(0.0, 300.0))
+
+
+def test_adopt_takes_a_matching_plan_only(planned) -> None:
+    _, first, _, _ = planned
+    other = Planner(Track.example(ds_m=10.0), "devbot", 1.0, solver="ipopt")
+    other.adopt(first)
+    assert other.last is first
+    coarse = Planner(Track.example(ds_m=20.0), "devbot", 1.0, solver="ipopt")
+    with pytest.raises(InputError, match="does not fit"):
+        coarse.adopt(first)
+    with pytest.raises(InputError, match="Solution"):
+        coarse.adopt("plan")  # type: ignore[arg-type]
