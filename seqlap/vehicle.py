@@ -45,7 +45,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
-from seqlap.errors import InputError
+from seqlap.errors import InputError, SeqlapError
 
 __all__ = [
     "PRESETS",
@@ -511,7 +511,8 @@ for _cls, _params, _table in (
     (Discretisation, _DISCRETISATION_PARAMS, "discretisation"),
 ):
     _fields = {f.name for f in dataclasses.fields(_cls)}
-    assert {p.field for p in _params} <= _fields, _cls  # the table names real fields
+    if not {p.field for p in _params} <= _fields:  # the table must name real fields
+        raise SeqlapError(f"vehicle schema table names unknown fields of {_cls.__name__}")
     _cls.__doc__ = (_cls.__doc__ or "").rstrip() + _attributes_doc(_params, _table)
 del _cls, _params, _table, _fields
 

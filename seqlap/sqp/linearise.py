@@ -47,7 +47,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from seqlap.collocation import DEGREE, CollocationNLP
-from seqlap.errors import InputError
+from seqlap.errors import InputError, SeqlapError
 
 #: Ways to make the reduced Hessian blocks positive definite (see :class:`Linearizer`).
 CONVEXIFICATIONS = ("augmented", "clip")
@@ -204,7 +204,7 @@ class Linearizer:
         if not np.array_equal(self.oth_r[self.cont_o], cont) or not np.array_equal(
             self.a_v[: nlp.nx], np.arange(nlp.nx)
         ):
-            raise AssertionError("continuity rows / states not where the layout puts them")
+            raise SeqlapError("continuity rows / states not where the layout puts them")
         self.nl = self.loc_v.size
         self.n_o = self.oth_r.size
         # position of U_k+1 / X_k+1 in the reduced next block: j_next columns (xn, un)
@@ -214,7 +214,7 @@ class Linearizer:
         self.next_cols_in_a = np.searchsorted(self.a_v, cols[keep])
         self.J_next_o = self.fns.j_next[self.oth_r][:, keep]  # (n_o, n_next_kept)
         if np.any(self.fns.j_next[self.loc_r]):
-            raise AssertionError("local rows must not depend on the next interval")
+            raise SeqlapError("local rows must not depend on the next interval")
         self.eq_o = self.lo_o == self.hi_o
         # pattern of the reduced Hessian with neighbour coupling, for the PD test
         n, na = nlp.n_intervals, self.na

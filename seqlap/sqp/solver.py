@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from seqlap.collocation import CollocationNLP
+from seqlap.errors import SeqlapError
 from seqlap.sqp.backends import make_backend
 from seqlap.sqp.linearise import Linearizer
 from seqlap.sqp.qp import QPStructure
@@ -149,7 +150,7 @@ class SQPSolver:
         self.l_idx = l_idx
         Q = nlp.Q.tocsc()
         if Q[l_idx][:, :].nnz:
-            raise AssertionError("regularisation must not act on local variables")
+            raise SeqlapError("regularisation must not act on local variables")
         self.Q_aa = Q[a_idx][:, a_idx].tocsc()
         self.lin = Linearizer(
             nlp,
@@ -160,7 +161,7 @@ class SQPSolver:
         )
         lin = self.lin
         if not np.array_equal(lin.a_v, a_v):
-            raise AssertionError("reduced variables differ between solver and linearizer")
+            raise SeqlapError("reduced variables differ between solver and linearizer")
         ngs = nlp.n_g_stage
         self.lo_o = nlp.lbg[:ngs][lin.oth_r]
         self.hi_o = nlp.ubg[:ngs][lin.oth_r]
