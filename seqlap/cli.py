@@ -155,8 +155,6 @@ def _cmd_replan(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     if args.window is not None and args.cold:
         raise InputError("--window and --cold exclude each other: a window starts from the plan")
-    if args.window is not None and args.solver == "sqp":
-        raise InputError("--window runs on the IPOPT reference for now: add --solver ipopt")
     if args.vehicle is None:
         args.vehicle = scenario.vehicle
     planner = _make_planner(args, str(scenario.track_path), scenario.friction)

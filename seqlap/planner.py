@@ -236,15 +236,13 @@ class Planner:
         key = (win.k0, win.m)
         if key not in self._windows:
             if self.solver_name == "sqp":
-                # the SQP's QP pattern assumes the same row bounds on every interval;
-                # a window relaxes the rows at its two ends
-                raise InputError(
-                    "windowed replans run on the IPOPT reference for now: use "
-                    "solver='ipopt' (--solver ipopt), or replan the full lap with the SQP"
-                )
-            from reference.ipopt import IpoptSolver
+                from seqlap.sqp.solver import SQPOptions, SQPSolver
 
-            solver = IpoptSolver(win.nlp, self._options, compiled=False)
+                solver: Any = SQPSolver(win.nlp, SQPOptions(qp=self.qp_name, **self._options))
+            else:
+                from reference.ipopt import IpoptSolver
+
+                solver = IpoptSolver(win.nlp, self._options, compiled=False)
             self._windows[key] = (win, solver)
         return self._windows[key]
 
@@ -254,19 +252,24 @@ class Planner:
         win, solver = self._window_solver(window)
         p_win = win.params(params)
         w0, lam0 = win.start(last.w, last.lam_g)
-        nb = self.nlp.n_blk
-        lam_x_last = last.stats.get("lam_x")
-        lam_x0 = None
-        if lam0 is not None and lam_x_last is not None:
-            lam_x0 = np.asarray(lam_x_last).reshape(self.nlp.n_intervals, nb)[win.blocks].ravel()
-        res = solver.solve(p_win, w0, lam0, lam_x0)
-        stats: dict[str, Any] = {"return_status": res.return_status}
-        lam_x_new = None
-        if lam_x_last is not None:
-            lam_x_new = np.asarray(lam_x_last).reshape(-1, nb).copy()
-            lam_x_new[win.blocks[: win.m]] = np.asarray(res.lam_x).reshape(-1, nb)[: win.m]
-            lam_x_new = lam_x_new.ravel()
-        stats["lam_x"] = lam_x_new
+        if self.solver_name == "sqp":
+            res = solver.solve(p_win, w0, lam0)
+            stats: dict[str, Any] = {"kkt": res.kkt, "qp_iterations": res.qp_iterations}
+        else:
+            nb = self.nlp.n_blk
+            lam_x_last = last.stats.get("lam_x")
+            lam_x0 = None
+            if lam0 is not None and lam_x_last is not None:
+                lam_x_full = np.asarray(lam_x_last).reshape(self.nlp.n_intervals, nb)
+                lam_x0 = lam_x_full[win.blocks].ravel()
+            res = solver.solve(p_win, w0, lam0, lam_x0)
+            stats = {"return_status": res.return_status}
+            lam_x_new = None
+            if lam_x_last is not None:
+                lam_x_new = np.asarray(lam_x_last).reshape(-1, nb).copy()
+                lam_x_new[win.blocks[: win.m]] = np.asarray(res.lam_x).reshape(-1, nb)[: win.m]
+                lam_x_new = lam_x_new.ravel()
+            stats["lam_x"] = lam_x_new
         w, lam_g = win.stitch(last.w, last.lam_g, res.w, res.lam_g)
         total = time.perf_counter() - t_start
         stats.update(

@@ -63,3 +63,16 @@ def test_adopt_takes_a_matching_plan_only(planned) -> None:
         coarse.adopt(first)
     with pytest.raises(InputError, match="Solution"):
         coarse.adopt("plan")  # type: ignore[arg-type]
+
+
+def test_sqp_window_matches_the_ipopt_window(planned) -> None:
+    planner, first, patch, s_patch = planned
+    window = (s_patch - 150.0, 350.0)
+    planner._last, planner.friction = first, FrictionMap.constant(1.0)
+    ref = planner.replan(patch, window=window)
+    sqp = Planner(planner.track, "devbot", 1.0, solver="sqp")
+    sqp.adopt(first)
+    win = sqp.replan(patch, window=window)
+    assert win.status == "optimal" and ref.status == "optimal"
+    assert win.max_violation <= 1e-6
+    assert abs(win.lap_time_s - ref.lap_time_s) <= 2e-3

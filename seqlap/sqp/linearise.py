@@ -196,8 +196,10 @@ class Linearizer:
         self.na = self.a_v.size
         # other rows that involve one interval only (no next-interval term)
         self.local_o = ~np.any(self.fns.j_next[self.oth_r] != 0.0, axis=1)
-        self.lo_o = nlp.lbg[: nlp.n_g_stage][self.oth_r]
-        self.hi_o = nlp.ubg[: nlp.n_g_stage][self.oth_r]
+        # (N, n_o) bounds of the other rows: the same on every interval of a lap, the
+        # end rows relaxed in a window (seqlap.window)
+        self.lo_o = nlp.lbg.reshape(nlp.n_intervals, nlp.n_g_stage)[:, self.oth_r]
+        self.hi_o = nlp.ubg.reshape(nlp.n_intervals, nlp.n_g_stage)[:, self.oth_r]
         # continuity rows among the other rows, and X_k at the head of a_k
         cont = np.arange(DEGREE * nlp.nx, DEGREE * nlp.nx + nlp.nx)
         self.cont_o = np.searchsorted(self.oth_r, cont)
@@ -342,11 +344,11 @@ class Linearizer:
             (H (N, na, na), C (N, na, na) or None, q, rho, n_negative (-1 if clipped),
             (act, Jk, Jn, bound) for :meth:`augmented_gradient`).
         """
-        lo, hi = self.lo_o[None, :], self.hi_o[None, :]
-        bound = np.where(self.eq_o[None, :], lo, np.where(lam > 0.0, hi, lo))
+        lo, hi = self.lo_o, self.hi_o
+        bound = np.where(self.eq_o, lo, np.where(lam > 0.0, hi, lo))
         finite = np.isfinite(bound)
         r = g_o - np.where(finite, bound, 0.0)
-        act = self.eq_o[None, :] | ((np.abs(lam) > ACTIVE_LAM) & finite & (np.abs(r) < ACTIVE_GAP))
+        act = self.eq_o | ((np.abs(lam) > ACTIVE_LAM) & finite & (np.abs(r) < ACTIVE_GAP))
         r = np.where(act, r, 0.0)
         Jk = J_o * act[:, :, None]
         Jn = np.zeros_like(J_o)

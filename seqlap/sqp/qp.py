@@ -53,7 +53,8 @@ class QPStructure:
         n: intervals N.
         na: reduced variables per interval.
         n_o: non-local rows per interval.
-        lo_stage, hi_stage: (n_o,) bounds of the non-local rows of an interval.
+        lo_stage, hi_stage: bounds of the non-local rows, (n_o,) for every interval
+            alike or (N, n_o) per interval (a window relaxes the rows at its ends).
         J_next: (n_o, m) constant derivative of the rows w.r.t. the next interval's
             reduced variables at columns ``next_cols`` (m,) of da_k+1.
         Q_aa: (N*na, N*na) constant PSD regularisation in reduced variables.
@@ -76,20 +77,23 @@ class QPStructure:
         self.n, self.na, self.n_o = n, na, n_o
         self.coupled = bool(coupled)
         self.n_d = n * na
-        lo_stage = np.asarray(lo_stage, float)
-        hi_stage = np.asarray(hi_stage, float)
-        self.lo_stage, self.hi_stage = lo_stage, hi_stage
-        eq = np.isfinite(lo_stage) & np.isfinite(hi_stage) & (lo_stage == hi_stage)
-        # slack signs per stage row: +1 helps a row below its lower bound, -1 above upper
+        # (N, n_o) row bounds; a (n_o,) vector stands for the same bounds on every interval
+        lo_rows = np.broadcast_to(np.asarray(lo_stage, float), (n, n_o)).copy()
+        hi_rows = np.broadcast_to(np.asarray(hi_stage, float), (n, n_o)).copy()
+        self.lo_rows, self.hi_rows = lo_rows, hi_rows
+        # slack signs per stage row (the same on every interval, so the pattern is fixed):
+        # +1 helps a row below a finite lower bound, -1 above a finite upper bound; rows
+        # without bounds on some interval keep their slacks there, unused
+        has_lo = np.isfinite(lo_rows).any(axis=0)
+        has_hi = np.isfinite(hi_rows).any(axis=0)
+        eq = (np.isfinite(lo_rows) & (lo_rows == hi_rows)).any(axis=0)
         signs: list[list[float]] = []
         for i in range(n_o):
             s = []
-            if np.isfinite(lo_stage[i]) or eq[i]:
+            if has_lo[i] or eq[i]:
                 s.append(+1.0)
-            if np.isfinite(hi_stage[i]) or eq[i]:
+            if has_hi[i] or eq[i]:
                 s.append(-1.0)
-            if eq[i]:
-                s = [+1.0, -1.0]
             signs.append(s)
         n_s_stage = sum(len(s) for s in signs)
         self.n_s = n * n_s_stage
@@ -183,8 +187,8 @@ class QPStructure:
         A = self._A.copy()
         A.data = self._A_map @ J_o.ravel() + self._A_const
         c = np.concatenate([q, np.full(self.n_s, nu_penalty)])
-        l = (self.lo_stage[None, :] - g_o).ravel()
-        u = (self.hi_stage[None, :] - g_o).ravel()
+        l = (self.lo_rows - g_o).ravel()
+        u = (self.hi_rows - g_o).ravel()
         lbz = np.concatenate([lb, np.zeros(self.n_s)])
         ubz = np.concatenate([ub, np.full(self.n_s, np.inf)])
         return QP(P=P, c=c, A=A, l=l, u=u, lb=lbz, ub=ubz, n_d=self.n_d)

@@ -162,15 +162,12 @@ class SQPSolver:
         lin = self.lin
         if not np.array_equal(lin.a_v, a_v):
             raise SeqlapError("reduced variables differ between solver and linearizer")
-        ngs = nlp.n_g_stage
-        self.lo_o = nlp.lbg[:ngs][lin.oth_r]
-        self.hi_o = nlp.ubg[:ngs][lin.oth_r]
         self.structure = QPStructure(
             n,
             lin.na,
             lin.n_o,
-            self.lo_o,
-            self.hi_o,
+            lin.lo_o,
+            lin.hi_o,
             lin.J_next_o,
             lin.next_cols_in_a,
             self.Q_aa,
@@ -195,8 +192,8 @@ class SQPSolver:
 
     def _violation(self, g: np.ndarray) -> np.ndarray:
         """Violation of each row (N, n_gs) in the NLP's units."""
-        ngs = self.nlp.n_g_stage
-        lo, hi = self.nlp.lbg[:ngs], self.nlp.ubg[:ngs]
+        shape = (self.nlp.n_intervals, self.nlp.n_g_stage)
+        lo, hi = self.nlp.lbg.reshape(shape), self.nlp.ubg.reshape(shape)
         return np.maximum(lo - g, 0.0) + np.maximum(g - hi, 0.0)
 
     def _kkt(self, lin, w: np.ndarray, lam_o: np.ndarray) -> dict[str, float]:
@@ -220,11 +217,11 @@ class SQPSolver:
         dist_b = np.where(need_lo, w - lbw, ubw - w)
         compl_b = np.where(bound_ok, np.abs(lam_x) * np.minimum(np.abs(dist_b), 1e20), 0.0)
         lam_x = np.where(bound_ok, lam_x, 0.0)
-        lo, hi = nlp.lbg[:ngs], nlp.ubg[:ngs]
+        lo, hi = nlp.lbg.reshape(n, ngs), nlp.ubg.reshape(n, ngs)
         g = lin.g
         dist_hi = np.where(np.isfinite(hi), hi - g, np.inf)
         dist_lo = np.where(np.isfinite(lo), g - lo, np.inf)
-        eq = (lo == hi)[None, :]
+        eq = lo == hi
         compl_rows = np.where(
             eq,
             0.0,
@@ -235,8 +232,8 @@ class SQPSolver:
             ),
         )
         # multipliers of the wrong sign for a one-sided row are dual infeasibility
-        wrong = np.where(~np.isfinite(hi)[None, :] & (lam > 0), lam, 0.0) + np.where(
-            ~np.isfinite(lo)[None, :] & (lam < 0), -lam, 0.0
+        wrong = np.where(~np.isfinite(hi) & (lam > 0), lam, 0.0) + np.where(
+            ~np.isfinite(lo) & (lam < 0), -lam, 0.0
         )
         primal = float(np.max(self._violation(g), initial=0.0))
         s_max = 100.0
