@@ -81,6 +81,7 @@ class Problem:
         model = build_model(self.vehicle, "double_track", "extended")
         self.nlp = build_nlp(track, model, self.basis.kind, self.basis.n_coeffs)
         self.ipopt = IpoptSolver(self.nlp)
+        self.sqp_iter = sqp_iter
         self.sqp = {
             name: SQPSolver(self.nlp, SQPOptions(qp=name, max_iter=sqp_iter)) for name in backends
         }
@@ -161,6 +162,21 @@ def replan_rows(
         status = r.status if viol <= 1e-6 else f"{r.status} (lap viol {viol:.1e})"
         label = f"ipopt-window {WINDOW_LENGTH_M:.0f} m"
         rows.append(Row(case, label, status, lap, r.iterations, t, lap - ref))
+        for name in prob.sqp:
+            sqp_win = SQPSolver(win.nlp, SQPOptions(qp=name, max_iter=prob.sqp_iter))
+
+            def window_sqp(s=sqp_win):
+                params = win.params(prob.params(before.patched(update)))
+                w0, lam0 = win.start(first.w, first.lam_g)
+                r = s.solve(params, w0, lam0)
+                return r, win.stitch(first.w, first.lam_g, r.w, r.lam_g)[0]
+
+            (r, w_st), t = _median_run(window_sqp, repeats)
+            lap = prob.nlp.lap_time(w_st, p1)
+            viol = max(prob.nlp.violation(w_st, p1))
+            status = r.status if viol <= 1e-6 else f"{r.status} (lap viol {viol:.1e})"
+            label = f"sqp-{name}-window {WINDOW_LENGTH_M:.0f} m"
+            rows.append(Row(case, label, status, lap, r.iterations, t, lap - ref))
     for name, solver in prob.sqp.items():
 
         def warm_sqp(s=solver):
