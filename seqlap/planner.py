@@ -129,15 +129,23 @@ class Planner:
     # ---- public API ------------------------------------------------------------------
     @property
     def last(self) -> Solution | None:
-        """The latest solution (None before the first solve)."""
+        """The plan the next replan starts from: the latest optimal or acceptable
+        solution (None before the first solve)."""
         return self._last
+
+    def _accept(self, friction: FrictionMap, params: np.ndarray, sol: Solution) -> None:
+        """The map is the new one whatever happened; the plan only if it converged
+        (a failed replan must not become the next warm start)."""
+        self.friction, self._params = friction, params
+        if sol.status in ("optimal", "acceptable") or self._last is None:
+            self._last = sol
 
     def solve(self) -> Solution:
         """Plan from scratch (initial guess from the track) with the current friction."""
         with self._lock:
             w0 = initial_guess(self.nlp, self._params)
             sol = self._run(self._params, w0, None, fit_time_s=0.0, t_start=time.perf_counter())
-            self._last = sol
+            self._accept(self.friction, self._params, sol)
             return sol
 
     def adopt(self, solution: Solution) -> None:
@@ -203,7 +211,7 @@ class Planner:
                         "and do not combine window with cold"
                     )
                 sol = self._run_window(params, window, fit_time_s=fit_time, t_start=t_start)
-                self.friction, self._params, self._last = new_map, params, sol
+                self._accept(new_map, params, sol)
                 return sol
             if cold or self._last is None:
                 w0 = initial_guess(self.nlp, params)
@@ -211,7 +219,7 @@ class Planner:
             else:
                 w0, lam = self._last.w, self._last.lam_g
             sol = self._run(params, w0, lam, fit_time_s=fit_time, t_start=t_start)
-            self.friction, self._params, self._last = new_map, params, sol
+            self._accept(new_map, params, sol)
             return sol
 
     # ---- internals ---------------------------------------------------------------------

@@ -76,3 +76,16 @@ def test_sqp_window_matches_the_ipopt_window(planned) -> None:
     assert win.status == "optimal" and ref.status == "optimal"
     assert win.max_violation <= 1e-6
     assert abs(win.lap_time_s - ref.lap_time_s) <= 2e-3
+
+
+def test_a_failed_replan_does_not_become_the_next_warm_start() -> None:
+    planner = Planner(
+        Track.example(ds_m=20.0), "devbot", 1.0, solver="ipopt", solver_options={"max_iter": 2}
+    )
+    first = planner.solve()
+    assert first.status == "max_iterations"  # honest: no partial iterate called optimal
+    assert planner.last is first  # nothing better to start from yet
+    second = planner.replan(0.9)
+    assert second.status == "max_iterations"
+    assert planner.last is first  # the failed replan is not the new plan
+    assert planner.friction.constant_mu == 0.9  # but the map is the new one
