@@ -40,7 +40,6 @@ from seqlap.friction import (
     FrictionBasis,
     FrictionMap,
     PolygonPatch,
-    fit_wheel_friction,
     load_friction_files,
     load_scenario,
 )
@@ -87,15 +86,7 @@ class Problem:
         }
 
     def params(self, friction: FrictionMap) -> np.ndarray:
-        fit = fit_wheel_friction(
-            self.track,
-            self.vehicle,
-            friction,
-            self.basis,
-            n_lo_m=self.nlp.n_lo_m,
-            n_hi_m=self.nlp.n_hi_m,
-        )
-        return self.nlp.parameters(fit)
+        return self.nlp.fit_friction(self.track, friction, self.basis)[0]
 
 
 def _median_run(fn, repeats: int) -> tuple[Any, float]:

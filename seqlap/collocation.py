@@ -39,6 +39,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from seqlap.errors import InputError
+from seqlap.friction import FrictionBasis, FrictionMap, WheelFriction, fit_wheel_friction
 from seqlap.model import STATES, VehicleModel
 
 #: Degree of the collocation polynomial (Gauss-Legendre points).
@@ -194,6 +195,33 @@ class CollocationNLP:
         return _friction_expr(self.friction, n_m, coeffs, centres, p[-1])
 
     # ---- parameters ------------------------------------------------------------
+    def fit_friction(
+        self, track, friction_map: FrictionMap, basis: FrictionBasis | None = None
+    ) -> tuple[np.ndarray, WheelFriction]:
+        """Fit ``friction_map`` per wheel on this NLP's lateral bounds (paper 4.3).
+
+        Args:
+            track: the track the NLP was built on.
+            friction_map: a :class:`seqlap.friction.FrictionMap`.
+            basis: a :class:`seqlap.friction.FrictionBasis` of this NLP's kind and
+                size; None uses the default basis of that kind.
+
+        Returns:
+            (stage parameters (N, n_p) from :meth:`parameters`, the
+            :class:`seqlap.friction.WheelFriction` fit).
+        """
+        if basis is None:
+            basis = FrictionBasis(kind=self.friction.kind, n_gauss=self.friction.n_coeffs)
+        fit = fit_wheel_friction(
+            track,
+            self.model.vehicle,
+            friction_map,
+            basis,
+            n_lo_m=self.n_lo_m,
+            n_hi_m=self.n_hi_m,
+        )
+        return self.parameters(fit), fit
+
     def parameters(self, friction) -> np.ndarray:
         """Stage parameters (N, n_p) for a per-wheel friction fit.
 

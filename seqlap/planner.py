@@ -24,7 +24,7 @@ import numpy as np
 
 from seqlap.collocation import build_nlp
 from seqlap.errors import InputError
-from seqlap.friction import FrictionBasis, FrictionMap, fit_wheel_friction
+from seqlap.friction import FrictionBasis, FrictionMap
 from seqlap.guess import initial_guess
 from seqlap.model import MODELS, build_model
 from seqlap.solution import Solution, make_solution
@@ -225,16 +225,8 @@ class Planner:
     # ---- internals ---------------------------------------------------------------------
     def _fit(self, friction: FrictionMap) -> tuple[np.ndarray, float]:
         t0 = time.perf_counter()
-        fit = fit_wheel_friction(
-            self.track,
-            self.vehicle,
-            friction,
-            self.basis,
-            n_lo_m=self.nlp.n_lo_m,
-            n_hi_m=self.nlp.n_hi_m,
-        )
-        self._fit_result = fit
-        return self.nlp.parameters(fit), time.perf_counter() - t0
+        params, self._fit_result = self.nlp.fit_friction(self.track, friction, self.basis)
+        return params, time.perf_counter() - t0
 
     def _window_solver(self, window: tuple[float, float]):
         from seqlap.window import make_window

@@ -7,7 +7,7 @@ import pytest
 
 from seqlap.collocation import DEGREE, build_nlp, legendre_coefficients
 from seqlap.errors import InputError
-from seqlap.friction import CirclePatch, FrictionBasis, FrictionMap, fit_wheel_friction
+from seqlap.friction import CirclePatch, FrictionBasis, FrictionMap
 from seqlap.guess import initial_guess
 from seqlap.model import build_model
 from seqlap.planner import Planner
@@ -20,10 +20,7 @@ def coarse():
     track = Track.example(ds_m=20.0)
     veh = load_vehicle("devbot")
     nlp = build_nlp(track, build_model(veh, "double_track"))
-    fit = fit_wheel_friction(
-        track, veh, FrictionMap.constant(1.0), FrictionBasis(), n_lo_m=nlp.n_lo_m, n_hi_m=nlp.n_hi_m
-    )
-    return track, nlp, nlp.parameters(fit)
+    return track, nlp, nlp.fit_friction(track, FrictionMap.constant(1.0))[0]
 
 
 @pytest.mark.parametrize("degree", range(2 * DEGREE))
@@ -128,8 +125,7 @@ def test_tyre_friction_modes_agree_on_a_uniform_map_and_differ_on_a_spot(coarse)
     ref = nlps["reference"]
 
     def rows(nlp, friction):
-        fit = fit_wheel_friction(track, veh, friction, basis, n_lo_m=nlp.n_lo_m, n_hi_m=nlp.n_hi_m)
-        params = nlp.parameters(fit)
+        params = nlp.fit_friction(track, friction, basis)[0]
         w = initial_guess(nlp, params)
         w = w + 0.01 * np.random.default_rng(0).standard_normal(w.size)  # off the line
         return np.asarray(nlp.functions()["g"](w, nlp.flat_parameters(params))).ravel()

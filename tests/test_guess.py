@@ -5,25 +5,18 @@ from __future__ import annotations
 import numpy as np
 
 from seqlap.collocation import build_nlp
-from seqlap.friction import CirclePatch, FrictionBasis, FrictionMap, fit_wheel_friction
+from seqlap.friction import CirclePatch, FrictionMap
 from seqlap.guess import initial_guess, lateral_offset
 from seqlap.model import build_model
 from seqlap.track import Track
 from seqlap.vehicle import load_vehicle
 
 
-def _params(track, nlp, veh, friction):
-    fit = fit_wheel_friction(
-        track, veh, friction, FrictionBasis(), n_lo_m=nlp.n_lo_m, n_hi_m=nlp.n_hi_m
-    )
-    return nlp.parameters(fit)
-
-
 def test_guess_stays_on_the_line_on_uniform_grip() -> None:
     track = Track.example(ds_m=6.0)
     veh = load_vehicle("devbot")
     nlp = build_nlp(track, build_model(veh))
-    params = _params(track, nlp, veh, FrictionMap.constant(0.9))
+    params = nlp.fit_friction(track, FrictionMap.constant(0.9))[0]
     assert np.allclose(lateral_offset(nlp, params), 0.0)
 
 
@@ -33,7 +26,7 @@ def test_guess_drives_around_a_spot_on_the_line() -> None:
     nlp = build_nlp(track, build_model(veh))
     k = track.n_points // 2
     spot = CirclePatch(float(track.x_m[k]), float(track.y_m[k]), 2.5, 0.0)
-    params = _params(track, nlp, veh, FrictionMap.constant(1.0).patched((spot,)))
+    params = nlp.fit_friction(track, FrictionMap.constant(1.0).patched((spot,)))[0]
     n = lateral_offset(nlp, params)
     x = track.x_m + n * track.normal_left[:, 0]
     y = track.y_m + n * track.normal_left[:, 1]

@@ -7,7 +7,7 @@ import pytest
 
 from reference.ipopt import STATUS_MAP, IpoptSolver
 from seqlap.collocation import build_nlp
-from seqlap.friction import FrictionBasis, FrictionMap, fit_wheel_friction
+from seqlap.friction import FrictionMap
 from seqlap.guess import initial_guess
 from seqlap.model import build_model
 from seqlap.solution import make_solution
@@ -20,10 +20,7 @@ def solved():
     track = Track.example(ds_m=10.0)
     veh = load_vehicle("devbot")
     nlp = build_nlp(track, build_model(veh, "double_track"))
-    fit = fit_wheel_friction(
-        track, veh, FrictionMap.constant(1.0), FrictionBasis(), n_lo_m=nlp.n_lo_m, n_hi_m=nlp.n_hi_m
-    )
-    params = nlp.parameters(fit)
+    params, fit = nlp.fit_friction(track, FrictionMap.constant(1.0))
     solver = IpoptSolver(nlp, compiled=False)
     res = solver.solve(params, initial_guess(nlp, params))
     return track, nlp, params, solver, res, fit
