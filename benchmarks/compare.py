@@ -138,36 +138,28 @@ def replan_rows(
     centre = _update_location(prob.track, update)
     if centre is not None:
         win = make_window(prob.nlp, centre - WINDOW_LEAD_M, WINDOW_LENGTH_M)
-        win_solver = IpoptSolver(win.nlp, compiled=False)
         lam_x = np.asarray(first.lam_x).reshape(prob.nlp.n_intervals, prob.nlp.n_blk)
-
-        def window_ipopt():
-            params = win.params(prob.params(before.patched(update)))
-            w0, lam0 = win.start(first.w, first.lam_g)
-            r = win_solver.solve(params, w0, lam0, lam_x[win.blocks].ravel())
-            return r, win.stitch(first.w, first.lam_g, r.w, r.lam_g)[0]
-
-        (r, w_st), t = _median_run(window_ipopt, repeats)
-        lap = prob.nlp.lap_time(w_st, p1)
-        viol = max(prob.nlp.violation(w_st, p1))
-        status = r.status if viol <= 1e-6 else f"{r.status} (lap viol {viol:.1e})"
-        label = f"ipopt-window {WINDOW_LENGTH_M:.0f} m"
-        rows.append(Row(case, label, status, lap, r.iterations, t, lap - ref))
+        ipopt_win = IpoptSolver(win.nlp, compiled=False)
+        solvers = {
+            "ipopt": lambda p, w0, lam0: ipopt_win.solve(p, w0, lam0, lam_x[win.blocks].ravel())
+        }
         for name in prob.sqp:
             sqp_win = SQPSolver(win.nlp, SQPOptions(qp=name, max_iter=prob.sqp_iter))
+            solvers[f"sqp-{name}"] = lambda p, w0, lam0, s=sqp_win: s.solve(p, w0, lam0)
+        for label, solve in solvers.items():
 
-            def window_sqp(s=sqp_win):
+            def window_run(solve=solve):
                 params = win.params(prob.params(before.patched(update)))
                 w0, lam0 = win.start(first.w, first.lam_g)
-                r = s.solve(params, w0, lam0)
+                r = solve(params, w0, lam0)
                 return r, win.stitch(first.w, first.lam_g, r.w, r.lam_g)[0]
 
-            (r, w_st), t = _median_run(window_sqp, repeats)
+            (r, w_st), t = _median_run(window_run, repeats)
             lap = prob.nlp.lap_time(w_st, p1)
             viol = max(prob.nlp.violation(w_st, p1))
             status = r.status if viol <= 1e-6 else f"{r.status} (lap viol {viol:.1e})"
-            label = f"sqp-{name}-window {WINDOW_LENGTH_M:.0f} m"
-            rows.append(Row(case, label, status, lap, r.iterations, t, lap - ref))
+            row_label = f"{label}-window {WINDOW_LENGTH_M:.0f} m"
+            rows.append(Row(case, row_label, status, lap, r.iterations, t, lap - ref))
     for name, solver in prob.sqp.items():
 
         def warm_sqp(s=solver):

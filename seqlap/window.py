@@ -91,8 +91,7 @@ class Window:
         lam0 = None
         if lam_full is not None:
             lam = np.asarray(lam_full, dtype=float).reshape(full.n_intervals, ngs)[self.blocks]
-            lam = np.where(np.isfinite(nlp.lbg) | np.isfinite(nlp.ubg), lam.ravel(), 0.0)
-            lam0 = lam
+            lam0 = np.where(self._kept_rows(), lam, 0.0).ravel()
         return w0, lam0
 
     def stitch(
@@ -114,10 +113,15 @@ class Window:
             return W.ravel(), None
         L = np.asarray(lam_full, dtype=float).reshape(full.n_intervals, ngs).copy()
         Lw = np.asarray(lam_win, dtype=float).reshape(self.m + 1, ngs)
-        kept = (np.isfinite(self.nlp.lbg) | np.isfinite(self.nlp.ubg)).reshape(self.m + 1, ngs)
+        kept = self._kept_rows()
         inner = L[self.blocks[: self.m]]
         L[self.blocks[: self.m]] = np.where(kept[: self.m], Lw[: self.m], inner)
         return W.ravel(), L.ravel()
+
+    def _kept_rows(self) -> np.ndarray:
+        """(m+1, n_gs) mask of the window's rows that keep a bound (not relaxed)."""
+        kept = np.isfinite(self.nlp.lbg) | np.isfinite(self.nlp.ubg)
+        return kept.reshape(self.m + 1, self.full.n_g_stage)
 
     def _pinned_columns(self) -> np.ndarray:
         """Block columns pinned at the ends: X and U without Gamma_y."""
