@@ -62,7 +62,7 @@ class Planner:
         friction: a :class:`~seqlap.friction.FrictionMap` or a constant mu (default 1).
         model: vehicle-model variant (see :data:`seqlap.model.MODELS`).
         ds: grid step [m] when ``track`` is a path (default 3.0).
-        solver: ``sqp`` (default) or ``ipopt`` (the reference).
+        solver: ``ipopt`` (the reference, default) or ``sqp``.
         qp: QP back end of the SQP (``osqp``, ``clarabel``, ``cvxpy``).
         tyres: ``extended`` or ``simple``.
         basis: friction-fit basis (Gaussian by default, paper eq. 15).
@@ -109,17 +109,9 @@ class Planner:
         self.nlp = build_nlp(
             self.track, self.model, self.basis.kind, self.basis.n_coeffs, tyre_friction
         )
-        options = dict(solver_options or {})
-        self._options = options
+        self._options = dict(solver_options or {})
         self._windows: dict[tuple[int, int], tuple[Any, Any]] = {}
-        if solver == "sqp":
-            from seqlap.sqp.solver import SQPOptions, SQPSolver
-
-            self._solver: Any = SQPSolver(self.nlp, SQPOptions(qp=qp, **options))
-        else:
-            from reference.ipopt import IpoptSolver
-
-            self._solver = IpoptSolver(self.nlp, options)
+        self._solver = self._make_solver(self.nlp, compiled=True)
         self.build_time_s = time.perf_counter() - t0
         self.friction = _as_friction(friction)
         self._params = self._fit(self.friction)[0]
@@ -235,16 +227,20 @@ class Planner:
         win = make_window(self.nlp, s_start, length)
         key = (win.k0, win.m)
         if key not in self._windows:
-            if self.solver_name == "sqp":
-                from seqlap.sqp.solver import SQPOptions, SQPSolver
-
-                solver: Any = SQPSolver(win.nlp, SQPOptions(qp=self.qp_name, **self._options))
-            else:
-                from reference.ipopt import IpoptSolver
-
-                solver = IpoptSolver(win.nlp, self._options, compiled=False)
-            self._windows[key] = (win, solver)
+            # a window is smaller and built on first use: IPOPT's JIT compile is not
+            # worth its seconds there
+            self._windows[key] = (win, self._make_solver(win.nlp, compiled=False))
         return self._windows[key]
+
+    def _make_solver(self, nlp, *, compiled: bool) -> Any:
+        """This planner's solver (SQP or IPOPT, with its options) on ``nlp``."""
+        if self.solver_name == "sqp":
+            from seqlap.sqp.solver import SQPOptions, SQPSolver
+
+            return SQPSolver(nlp, SQPOptions(qp=self.qp_name, **self._options))
+        from reference.ipopt import IpoptSolver
+
+        return IpoptSolver(nlp, self._options, compiled=compiled)
 
     def _run_window(self, params, window, *, fit_time_s: float, t_start: float) -> Solution:
         """Solve one window from the last plan and stitch it into the lap."""
