@@ -210,34 +210,23 @@ def lateral_offset(nlp: CollocationNLP, params: np.ndarray) -> np.ndarray:
         for side in (1.0, -1.0):
             dist = np.where(good[run] & (side * rel[run] >= 0.0), np.abs(rel[run]), np.inf)
             pick = np.argmin(dist, axis=1)
-            missing = int(np.sum(~np.isfinite(dist[np.arange(run.size), pick])))
+            chosen = dist[np.arange(run.size), pick]
+            found = np.isfinite(chosen)
+            # fewest points without a good offset on this side, then the shortest moves
             options.append(
-                (
-                    missing,
-                    float(
-                        np.mean(
-                            np.where(
-                                np.isfinite(dist[np.arange(run.size), pick]),
-                                dist[np.arange(run.size), pick],
-                                0.0,
-                            )
-                        )
-                    ),
-                    pick,
-                )
+                (int(np.sum(~found)), float(np.mean(np.where(found, chosen, 0.0))), pick)
             )
         _, _, pick = min(options, key=lambda o: (o[0], o[1]))
         target[run] = cand[rows[run], pick]
     # hold the target over the spot and the lead-in / lead-out, then blend
     lead = int(np.ceil(AVOID_LEAD_M / nlp.ds_m))
     offset = np.where(bad, target, 0.0)
-    weight = bad.astype(float)
+    held = bad.copy()
     for shift in range(1, lead + 1):
         for sgn in (-1, 1):
-            nb = np.roll(bad, sgn * shift)
-            take = nb & (weight == 0.0)
+            take = np.roll(bad, sgn * shift) & ~held
             offset = np.where(take, np.roll(offset, sgn * shift), offset)
-            weight = np.where(take, 1.0, weight)
+            held |= take
     return np.clip(_smoothed(offset, AVOID_BLEND_M / nlp.ds_m), n_lo, n_hi)
 
 
