@@ -364,12 +364,16 @@ def forward_check(
         ``elapsed_s``, ``method``, ``restart_every``.
 
     Raises:
-        InputError: shapes of ``params``, the primal vector or ``track`` do not fit.
+        InputError: shapes of ``params``, the primal vector or ``track`` do not fit,
+            or ``restart_every`` < 1.
     """
     w = solution_or_w.w if isinstance(solution_or_w, Solution) else solution_or_w
     w = np.asarray(w, dtype=float).ravel()
     params = np.asarray(params, dtype=float)
     _check_inputs(nlp, params, w, track)
+    if restart_every is not None and int(restart_every) < 1:
+        raise InputError(f"restart_every = {restart_every}: give a number of intervals >= 1")
+    every = None if restart_every is None else int(restart_every)
     t_start = time.perf_counter()
     n, nx, ds = nlp.n_intervals, nlp.nx, nlp.ds_m
     parts = nlp.unpack(w)
@@ -393,12 +397,10 @@ def forward_check(
     z = np.append(parts["x"][0], 0.0)
     n_fev = 0
     success, message = True, "integrated the whole lap"
-    if restart_every is not None and int(restart_every) < 1:
-        raise InputError(f"restart_every = {restart_every}: give a number of intervals >= 1")
     for k in range(n):
         s0 = float(nlp.s_m[k])
         u_k, p_k = u[k], params[k]
-        if restart_every is not None and k % int(restart_every) == 0:
+        if every is not None and k % every == 0:
             z = np.append(parts["x"][k], z[nx])
 
         def rhs(s: float, zz: np.ndarray, u_k=u_k, p_k=p_k) -> np.ndarray:
@@ -444,5 +446,5 @@ def forward_check(
         "n_fev": n_fev,
         "elapsed_s": time.perf_counter() - t_start,
         "method": method,
-        "restart_every": restart_every,
+        "restart_every": every,
     }
