@@ -41,13 +41,13 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from seqlap.collocation import DEGREE, CollocationNLP
 from seqlap.errors import InputError, SeqlapError
+from seqlap.sqp.stage_eval import StageEvaluator
 
 #: Ways to make the reduced Hessian blocks positive definite (see :class:`Linearizer`).
 CONVEXIFICATIONS = ("augmented", "clip")
@@ -72,51 +72,6 @@ AUGMENT_STEPS = (
     (10.0, 1e-4),
     (10.0, 1e-2),
 )
-
-
-@dataclass(frozen=True)
-class StageFunctions:
-    """Mapped CasADi functions of one NLP's interval derivatives.
-
-    ``jac(Y, XN, UN, P) -> (dt, g, grad_dt, J)`` with Y (nb, N), P (n_p, N); dt (1, N),
-    g (n_gs, N), grad_dt (nb, N), J (n_gs*nb, N) column-major per interval.
-    ``hess(Y, P, LAM) -> H`` with LAM (n_gs, N), H (nb*nb, N): the Hessian of
-    dt + lam'g with respect to y.
-    """
-
-    jac: ca.Function
-    hess: ca.Function
-    j_next: np.ndarray  # (n_gs, nx + nu) constant derivative w.r.t. (X_k+1, U_k+1)
-
-
-def stage_functions(nlp: CollocationNLP, parallel: bool = True) -> StageFunctions:
-    """Build the mapped derivative functions of ``nlp``'s stage function."""
-    st = nlp.stage
-    nb, nx, nu = nlp.n_blk, nlp.nx, nlp.nu
-    y = ca.SX.sym("y", nb)
-    xn = ca.SX.sym("xn", nx)
-    un = ca.SX.sym("un", nu)
-    p = ca.SX.sym("p", nlp.n_p)
-    lam = ca.SX.sym("lam", nlp.n_g_stage)
-    dt, g = st(y, xn, un, p)
-    jac = ca.Function(
-        "stage_jac",
-        [y, xn, un, p],
-        [dt, g, ca.gradient(dt, y), ca.vec(ca.densify(ca.jacobian(g, y)))],
-    )
-    lag = dt + ca.dot(lam, g)
-    hess = ca.Function("stage_hess", [y, p, lam], [ca.vec(ca.densify(ca.hessian(lag, y)[0]))])
-    j_next_fn = ca.Function(
-        "stage_jnext", [y, xn, un, p], [ca.densify(ca.jacobian(g, ca.vertcat(xn, un)))]
-    )
-    j_next = np.asarray(j_next_fn(np.zeros(nb), np.zeros(nx), np.zeros(nu), np.zeros(nlp.n_p)))
-    n = nlp.n_intervals
-    how, workers = ("thread", 2) if parallel else ("serial", 1)
-    return StageFunctions(
-        jac=jac.map(n, how, workers) if workers > 1 else jac.map(n),
-        hess=hess.map(n, how, workers) if workers > 1 else hess.map(n),
-        j_next=j_next,
-    )
 
 
 @dataclass
@@ -173,7 +128,7 @@ class Linearizer:
         self,
         nlp: CollocationNLP,
         min_eig: float = 1e-6,
-        parallel: bool = True,
+        compiled: bool = True,
         convexify: str = "augmented",
         Q_aa: sp.spmatrix | None = None,
         rho: float = 100.0,
@@ -184,7 +139,7 @@ class Linearizer:
                 f"{', '.join(CONVEXIFICATIONS)}"
             )
         self.nlp = nlp
-        self.fns = stage_functions(nlp, parallel=parallel)
+        self.ev = StageEvaluator(nlp.stage, nlp.n_intervals, compiled=compiled)
         self.min_eig = float(min_eig)
         self.convexify = convexify
         self.rho = float(rho)
@@ -195,7 +150,7 @@ class Linearizer:
         self.oth_r = np.setdiff1d(np.arange(nlp.n_g_stage), self.loc_r)
         self.na = self.a_v.size
         # other rows that involve one interval only (no next-interval term)
-        self.local_o = ~np.any(self.fns.j_next[self.oth_r] != 0.0, axis=1)
+        self.local_o = ~np.any(self.ev.j_next[self.oth_r] != 0.0, axis=1)
         # (N, n_o) bounds of the other rows: the same on every interval of a lap, the
         # end rows relaxed in a window (seqlap.window)
         self.lo_o = nlp.lbg.reshape(nlp.n_intervals, nlp.n_g_stage)[:, self.oth_r]
@@ -214,8 +169,8 @@ class Linearizer:
         cols = np.arange(nx + nu)  # block positions of X then U
         keep = np.isin(cols, self.a_v)
         self.next_cols_in_a = np.searchsorted(self.a_v, cols[keep])
-        self.J_next_o = self.fns.j_next[self.oth_r][:, keep]  # (n_o, n_next_kept)
-        if np.any(self.fns.j_next[self.loc_r]):
+        self.J_next_o = self.ev.j_next[self.oth_r][:, keep]  # (n_o, n_next_kept)
+        if np.any(self.ev.j_next[self.loc_r]):
             raise SeqlapError("local rows must not depend on the next interval")
         self.eq_o = self.lo_o == self.hi_o
         # pattern of the reduced Hessian with neighbour coupling, for the PD test
@@ -236,15 +191,9 @@ class Linearizer:
         current multipliers of the other rows ``lam_other`` (N, n_o)."""
         nlp = self.nlp
         n, nb, ngs = nlp.n_intervals, nlp.n_blk, nlp.n_g_stage
-        nx, nu = nlp.nx, nlp.nu
         t0 = time.perf_counter()
         Y = nlp.blocks(w)
-        Yn = np.roll(Y, -1, axis=0)
-        dt, g, gdt, Jv = self.fns.jac(Y.T, Yn[:, :nx].T, Yn[:, nx : nx + nu].T, P.T)
-        dt = np.asarray(dt).ravel()
-        g = np.asarray(g).T  # (N, ngs)
-        gdt = np.asarray(gdt).T  # (N, nb)
-        J = np.asarray(Jv).T.reshape(n, nb, ngs).transpose(0, 2, 1)  # (N, ngs, nb)
+        dt, g, gdt, J = self.ev.jacobian(Y, P)  # (N,), (N, ngs), (N, nb), (N, ngs, nb)
         t1 = time.perf_counter()
 
         # regularisation gradient (acts on a-variables only)
@@ -269,8 +218,7 @@ class Linearizer:
         lam = np.zeros((n, ngs))
         lam[:, lr] = lam_local
         lam[:, orr] = lam_other
-        Hv = self.fns.hess(Y.T, P.T, lam.T)
-        Hf = np.asarray(Hv).T.reshape(n, nb, nb)
+        Hf = self.ev.hessian(Y, P, lam)  # (N, nb, nb)
         t3 = time.perf_counter()
 
         Haa = Hf[:, av][:, :, av]

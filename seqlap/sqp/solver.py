@@ -34,6 +34,7 @@ import numpy as np
 
 from seqlap.collocation import CollocationNLP
 from seqlap.errors import SeqlapError
+from seqlap.sqp.active_set import ActiveSetQP
 from seqlap.sqp.backends import make_backend
 from seqlap.sqp.linearise import Linearizer
 from seqlap.sqp.qp import QPStructure
@@ -78,6 +79,9 @@ class SQPOptions:
             violation of 9e-5 that the merit rejected).
         penalty_decrease: let the l1 weight come down (halving) when it is more than
             4x what the multipliers need.
+        active_set: solve each QP first on the last QP's active set (one sparse
+            LDL', verified; :mod:`seqlap.sqp.active_set`), the back end only when
+            that guess does not verify within a few active-set rounds.
         qp_settings: options passed to the QP back end.
         callback: called with each iteration's log record (a dict).
     """
@@ -101,6 +105,7 @@ class SQPOptions:
     rho: float = 100.0
     soc_max: int = 2
     penalty_decrease: bool = True
+    active_set: bool = True
     qp_settings: dict[str, Any] = field(default_factory=dict)
     callback: Callable[[dict[str, Any]], None] | None = None
 
@@ -175,7 +180,8 @@ class SQPSolver:
         )
         settings = {**QP_DEFAULTS.get(self.options.qp, {}), **self.options.qp_settings}
         self.backend = make_backend(self.options.qp, settings)
-        self._values = nlp.stage.map(n)
+        if self.options.active_set:
+            self.backend = ActiveSetQP(self.backend)
         self._last_rho = 0.0
         self.build_time_s = time.perf_counter() - t0
 
@@ -183,12 +189,8 @@ class SQPSolver:
     def _values_at(self, w: np.ndarray, P: np.ndarray) -> tuple[float, np.ndarray]:
         """Objective and rows (N, n_gs) at w."""
         nlp = self.nlp
-        nx, nu = nlp.nx, nlp.nu
-        Y = nlp.blocks(w)
-        Yn = np.roll(Y, -1, axis=0)
-        dt, g = self._values(Y.T, Yn[:, :nx].T, Yn[:, nx : nx + nu].T, P.T)
-        f = float(np.sum(np.asarray(dt)) + 0.5 * w @ (nlp.Q @ w))
-        return f, np.asarray(g).T
+        dt, g = self.lin.ev.values(nlp.blocks(w), P)
+        return float(np.sum(dt) + 0.5 * w @ (nlp.Q @ w)), g
 
     def _violation(self, g: np.ndarray) -> np.ndarray:
         """Violation of each row (N, n_gs) in the NLP's units."""
@@ -205,7 +207,7 @@ class SQPSolver:
         lam[:, self.lin.loc_r] = lin.lam_local
         lam[:, self.lin.oth_r] = lam_o
         r = np.einsum("kgb,kg->kb", lin.J_full, lam) + lin.grad_dt
-        r_next = lam @ self.lin.fns.j_next  # (N, nx+nu): derivative w.r.t. next X, U
+        r_next = lam @ self.lin.ev.j_next  # (N, nx+nu): derivative w.r.t. next X, U
         r[:, : nx + nu] += np.roll(r_next, 1, axis=0)
         r = r.ravel() + nlp.Q @ w
         # bound multipliers lam_x = -r, attributed to the bound their sign points to

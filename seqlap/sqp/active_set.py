@@ -1,0 +1,369 @@
+"""Active-set warm start of the SQP's elastic QP: one sparse LDL' per guess.
+
+Between SQP iterations, and from one replan to the next, the QP keeps its pattern
+and mostly its active set.  Given a guess of that set, the QP's solution is the
+solution of one linear (KKT) system, which a sparse LDL' factorisation (``qdldl``,
+OSQP's own, with the symbolic analysis done once) solves in a fraction of an
+interior-point solve.  :class:`ActiveSetQP` therefore
+
+1. takes the active set of the last solution it returned (or of the warm start
+   ``z0, y0`` it is given),
+2. solves the equality-constrained QP on it and *verifies* the result against all
+   of the QP's optimality conditions (primal feasibility of every row and bound,
+   dual signs, multipliers within the l1 weight); a verified point is the QP's
+   solution, exact to the factorisation's accuracy,
+3. otherwise updates the guess as a primal-dual active-set method (rows and bounds
+   that are violated enter, those with multipliers of the wrong sign leave, rows
+   whose multiplier exceeds the l1 weight turn elastic), for a few rounds,
+4. and falls back to the inner back end (Clarabel, OSQP, cvxpy) when that does not
+   settle; an inaccurate inner solution is polished by the same rounds.
+
+The elastic slacks are not unknowns of the linear system: a row is inactive
+(multiplier 0), active (row at its bound, multiplier free within the l1 weight) or
+elastic (multiplier fixed at +-nu, the slack takes the violation), so the system
+has the step d and the row multipliers only (dimension n_d + m).  Variables at a
+bound (variable bounds and the trust-region box) are fixed.  The matrix keeps one
+pattern: an inactive row or a fixed variable keeps its entries as explicit zeros
+with a unit diagonal, so the factorisation's symbolic analysis is reused.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import scipy.sparse as sp
+
+from seqlap.sqp.backends import QPBackend, QPResult
+from seqlap.sqp.qp import QP
+
+# row states
+_INACTIVE, _LOWER, _UPPER, _EQUAL, _ELASTIC_LO, _ELASTIC_HI = range(6)
+# bound states of the step
+_FREE, _AT_LB, _AT_UB = range(3)
+
+
+class ActiveSetQP(QPBackend):
+    """Active-set solves of the Sl1QP of :mod:`seqlap.sqp.qp`, inner back end as fallback.
+
+    Args:
+        inner: the back end that solves a QP whose active set is not known.
+        max_rounds: active-set updates tried before falling back.
+        tol: primal and dual tolerance of the verification (absolute, the QP's
+            scaled units; a scale of max(1, |bound|) or max(1, nu) applies).
+        delta: regularisation of the multiplier block for the factorisation; the
+            solution is refined against the unregularised system.
+
+    ``stats`` counts QPs solved by the warm active set, by later rounds, by the
+    inner back end, and polished inner solutions.
+    """
+
+    def __init__(
+        self,
+        inner: QPBackend,
+        max_rounds: int = 6,
+        tol: float = 1e-9,
+        delta: float = 1e-10,
+    ):
+        import qdldl  # noqa: F401  (an import error surfaces at construction)
+
+        self.inner = inner
+        self.name = f"{inner.name}+active-set"
+        self.max_rounds = int(max_rounds)
+        self.tol = float(tol)
+        self.delta = float(delta)
+        self._layout: _KKTLayout | None = None
+        self._rows: np.ndarray | None = None
+        self._bounds: np.ndarray | None = None
+        self.stats = {"warm": 0, "rounds": 0, "inner": 0, "polished": 0}
+
+    def forget(self) -> None:
+        """Drop the remembered active set (the next QP starts from the inner solver)."""
+        self._rows = self._bounds = None
+
+    def solve(self, qp: QP, z0=None, y0=None) -> QPResult:
+        t0 = time.perf_counter()
+        if self._layout is None or not self._layout.fits(qp):
+            self._layout = _KKTLayout(qp)
+            self.forget()
+        lay = self._layout
+        if z0 is not None and y0 is not None and self._rows is None:
+            self._rows, self._bounds = lay.classify(qp, z0[: qp.n_d], y0, _bound_duals(qp, z0, y0))
+        n_lin = 0
+        if self._rows is not None:
+            out = self._rounds(qp, self._rows, self._bounds)
+            n_lin += out[-1]
+            if out[0] is not None:
+                self.stats["warm" if out[-1] == 1 else "rounds"] += 1
+                return self._result(qp, out, n_lin, t0)
+        res = self.inner.solve(qp, z0, y0)
+        self.stats["inner"] += 1
+        if res.status not in ("solved", "inaccurate", "max_iterations"):
+            self.forget()
+            return res
+        rows, bounds = lay.classify(qp, res.z[: qp.n_d], res.y, res.y_bounds[: qp.n_d])
+        if res.status == "solved":
+            self._rows, self._bounds = rows, bounds
+            return QPResult(
+                res.status, res.z, res.y, res.y_bounds, res.iterations + n_lin,
+                time.perf_counter() - t0,
+            )  # fmt: skip
+        out = self._rounds(qp, rows, bounds)  # polish an inaccurate inner solution
+        n_lin += out[-1]
+        if out[0] is not None:
+            self.stats["polished"] += 1
+            return self._result(qp, out, n_lin + res.iterations, t0)
+        self.forget()
+        return QPResult(
+            res.status, res.z, res.y, res.y_bounds, res.iterations + n_lin,
+            time.perf_counter() - t0,
+        )  # fmt: skip
+
+    def _result(self, qp: QP, out, iterations: int, t0: float) -> QPResult:
+        d, y, yb, rows, bounds, _ = out
+        self._rows, self._bounds = rows, bounds
+        z, y_bounds = self._layout.full_solution(qp, d, y, yb)
+        return QPResult("solved", z, y, y_bounds, iterations, time.perf_counter() - t0)
+
+    def _rounds(self, qp: QP, rows: np.ndarray, bounds: np.ndarray):
+        """Primal-dual active-set rounds from (rows, bounds); (d, y, yb, rows, bounds,
+        n_solves) when a guess verifies, else (None, ..., n_solves)."""
+        lay = self._layout
+        for k in range(self.max_rounds):
+            sol = lay.solve(qp, rows, bounds, self.delta)
+            if sol is None:
+                return None, None, None, None, None, k + 1
+            d, y, yb = sol
+            new_rows, new_bounds = lay.update(qp, d, y, yb, rows, bounds, self.tol)
+            if np.array_equal(new_rows, rows) and np.array_equal(new_bounds, bounds):
+                return d, y, yb, rows, bounds, k + 1
+            rows, bounds = new_rows, new_bounds
+        return None, None, None, None, None, self.max_rounds
+
+
+def _bound_duals(qp: QP, z: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Step-bound duals implied by stationarity at (z, y): -(P z + c + A' y) on d."""
+    Pz = qp.P @ z + qp.P.T @ z - qp.P.diagonal() * z
+    return -(Pz + qp.c + qp.A.T @ y)[: qp.n_d]
+
+
+class _KKTLayout:
+    """The fixed pattern of the active-set KKT matrix of one QP structure.
+
+    Upper triangle of [[P_dd, A_d'], [A_d, -D]] in CSC (dimension n_d + m), every
+    diagonal entry present; maps from the QP's P and A data to its entries.
+    """
+
+    def __init__(self, qp: QP):
+        import qdldl
+
+        self._qdldl = qdldl
+        nd, m = qp.n_d, qp.A.shape[0]
+        self.n_d, self.m = nd, m
+        self.shape_P, self.nnz_P, self.nnz_A = qp.P.shape, qp.P.nnz, qp.A.nnz
+        P, A = qp.P, qp.A
+        if not (P.has_sorted_indices and A.has_sorted_indices):
+            raise ValueError("P and A need sorted CSC indices")
+        # slacks: which row each slack column serves, with its sign
+        As = A[:, nd:].tocsc()
+        if np.any(np.diff(As.indptr) != 1):
+            raise ValueError("every slack column must serve exactly one row")
+        s_row, s_sign = As.indices, As.data
+        self.slack_lo = np.full(m, -1)  # slack that lifts a row above its lower bound
+        self.slack_hi = np.full(m, -1)
+        self.slack_lo[s_row[s_sign > 0]] = np.nonzero(s_sign > 0)[0]
+        self.slack_hi[s_row[s_sign < 0]] = np.nonzero(s_sign < 0)[0]
+        # the step's columns lead both matrices, and P has none for the slacks
+        self.nnz_Pd, self.nnz_Ad = int(P.indptr[nd]), int(A.indptr[nd])
+        if self.nnz_Pd != P.nnz:
+            raise ValueError("the slacks must not enter P")
+        self.pr = P.indices[: self.nnz_Pd]
+        self.pc = np.repeat(np.arange(nd), np.diff(P.indptr[: nd + 1]))
+        if np.any(self.pr > self.pc):
+            raise ValueError("P must be upper triangular")
+        self.ar = A.indices[: self.nnz_Ad]
+        self.ac = np.repeat(np.arange(nd), np.diff(A.indptr[: nd + 1]))
+        dim = nd + m
+        rows = np.concatenate([self.pr, self.ac, np.arange(dim)])
+        cols = np.concatenate([self.pc, nd + self.ar, np.arange(dim)])
+        # distinct (row, col) in CSC order and each entry's position (the top diagonal
+        # adds to P's diagonal)
+        key = cols.astype(np.int64) * dim + rows
+        uniq, pos = np.unique(key, return_inverse=True)
+        self.entry_pos = pos
+        self.n_kkt = uniq.size
+        self.diag_bot = pos[self.nnz_Pd + self.nnz_Ad + nd :]
+        ucols = uniq // dim
+        self.indices = (uniq % dim).astype(np.int32)
+        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(ucols, minlength=dim))]).astype(
+            np.int32
+        )
+        self.dim = dim
+        self._solver = None
+
+    def fits(self, qp: QP) -> bool:
+        return (
+            qp.n_d == self.n_d
+            and qp.A.shape[0] == self.m
+            and qp.P.shape == self.shape_P
+            and qp.P.nnz == self.nnz_P
+            and qp.A.nnz == self.nnz_A
+        )
+
+    # ---- one linear solve ---------------------------------------------------------------
+    def _A_d(self, qp: QP) -> sp.csc_matrix:
+        """The step's columns of A (a view of the leading columns)."""
+        A = qp.A
+        return sp.csc_matrix(
+            (A.data[: self.nnz_Ad], A.indices[: self.nnz_Ad], A.indptr[: self.n_d + 1]),
+            shape=(self.m, self.n_d),
+        )
+
+    def _P_d(self, qp: QP) -> sp.csc_matrix:
+        P = qp.P
+        return sp.csc_matrix(
+            (P.data, P.indices, P.indptr[: self.n_d + 1]), shape=(self.n_d, self.n_d)
+        )
+
+    def solve(self, qp: QP, rows: np.ndarray, bounds: np.ndarray, delta: float):
+        """(d, y, yb) of the equality-constrained QP on (rows, bounds), or None when
+        the factorisation fails."""
+        nd, m = self.n_d, self.m
+        free = bounds == _FREE
+        active = (rows == _LOWER) | (rows == _UPPER) | (rows == _EQUAL)
+        d_fix = np.where(bounds == _AT_LB, qp.lb[:nd], np.where(bounds == _AT_UB, qp.ub[:nd], 0.0))
+        y_fix = np.zeros(m)
+        y_fix[rows == _ELASTIC_LO] = -qp.c[nd + self.slack_lo[rows == _ELASTIC_LO]]
+        y_fix[rows == _ELASTIC_HI] = qp.c[nd + self.slack_hi[rows == _ELASTIC_HI]]
+        target = np.where(rows == _LOWER, qp.l, qp.u)
+        target = np.where(active, target, 0.0)
+        # right-hand side of the reduced system
+        A_d, P_d = self._A_d(qp), self._P_d(qp)
+        Pdf = P_d @ d_fix + P_d.T @ d_fix - P_d.diagonal() * d_fix
+        rhs_top = -qp.c[:nd] - Pdf - A_d.T @ y_fix
+        rhs_top = np.where(free, rhs_top, d_fix)
+        rhs_bot = np.where(active, target - A_d @ d_fix, -y_fix)
+        rhs = np.concatenate([rhs_top, rhs_bot])
+        # matrix values on the fixed pattern
+        pv = P_d.data * (free[self.pr] & free[self.pc])
+        av = A_d.data * (active[self.ar] & free[self.ac])
+        diag = np.concatenate([np.where(free, 0.0, 1.0), np.where(active, -delta, -1.0)])
+        vals = np.concatenate([pv, av, diag])
+        data = np.bincount(self.entry_pos, weights=vals, minlength=self.n_kkt)
+        K = sp.csc_matrix((data, self.indices, self.indptr), shape=(self.dim, self.dim))
+        try:
+            if self._solver is None:
+                self._solver = self._qdldl.Solver(K, upper=True)
+            else:
+                self._solver.update(K, upper=True)
+            x = self._solver.solve(rhs)
+            # refine against the unregularised matrix
+            data0 = data.copy()
+            data0[self.diag_bot] = np.where(active, 0.0, -1.0)
+            K0 = sp.csc_matrix((data0, self.indices, self.indptr), shape=(self.dim, self.dim))
+            diag0 = K0.diagonal()
+            scale = max(1.0, float(np.max(np.abs(rhs))))
+            for _ in range(4):
+                r = rhs - (K0 @ x + K0.T @ x - diag0 * x)
+                res = float(np.max(np.abs(r)))
+                if not np.isfinite(res) or res <= 1e-12 * scale:
+                    break
+                x = x + self._solver.solve(r)
+        except (ValueError, RuntimeError):
+            return None
+        if not np.all(np.isfinite(x)) or res > 1e-9 * scale:
+            return None
+        d, y = x[:nd], x[nd:]
+        y = np.where(active, y, y_fix)
+        Pd = P_d @ d + P_d.T @ d - P_d.diagonal() * d
+        yb = -(Pd + qp.c[:nd] + A_d.T @ y)
+        yb = np.where(free, 0.0, yb)
+        return d, y, yb
+
+    # ---- active sets ----------------------------------------------------------------------
+    def classify(self, qp: QP, d, y, yb):
+        """Row and bound states that a solution (d, y, yb) points to."""
+        nd = self.n_d
+        tol = 1e-7
+        r = self._A_d(qp) @ d
+        eq = np.isfinite(qp.l) & (qp.l == qp.u)
+        sl = tol * np.maximum(1.0, np.abs(np.where(np.isfinite(qp.l), qp.l, 0.0)))
+        su = tol * np.maximum(1.0, np.abs(np.where(np.isfinite(qp.u), qp.u, 0.0)))
+        below = r < qp.l - sl
+        above = r > qp.u + su
+        at_lo = np.isfinite(qp.l) & ((y < -tol) | (np.abs(r - qp.l) <= sl))
+        at_hi = np.isfinite(qp.u) & ((y > tol) | (np.abs(r - qp.u) <= su))
+        rows = np.full(self.m, _INACTIVE)
+        rows[at_lo] = _LOWER
+        rows[at_hi & ~at_lo] = _UPPER
+        rows[at_hi & at_lo] = np.where(y[at_hi & at_lo] > 0, _UPPER, _LOWER)
+        rows[eq] = _EQUAL
+        rows[below & (self.slack_lo >= 0)] = _ELASTIC_LO
+        rows[above & (self.slack_hi >= 0)] = _ELASTIC_HI
+        lb, ub = qp.lb[:nd], qp.ub[:nd]
+        bl = np.isfinite(lb) & ((yb < -tol) | (d - lb <= tol * np.maximum(1.0, np.abs(lb))))
+        bu = np.isfinite(ub) & ((yb > tol) | (ub - d <= tol * np.maximum(1.0, np.abs(ub))))
+        bounds = np.full(nd, _FREE)
+        bounds[bl] = _AT_LB
+        bounds[bu & ~bl] = _AT_UB
+        return rows, bounds
+
+    def update(self, qp: QP, d, y, yb, rows, bounds, tol: float):
+        """One primal-dual active-set update; unchanged states mean (d, y, yb) is
+        the QP's solution."""
+        nd = self.n_d
+        r = self._A_d(qp) @ d
+        l, u = qp.l, qp.u
+        sl = tol * np.maximum(1.0, np.abs(np.where(np.isfinite(l), l, 0.0)))
+        su = tol * np.maximum(1.0, np.abs(np.where(np.isfinite(u), u, 0.0)))
+        nu_lo = np.where(self.slack_lo >= 0, qp.c[nd + np.maximum(self.slack_lo, 0)], np.inf)
+        nu_hi = np.where(self.slack_hi >= 0, qp.c[nd + np.maximum(self.slack_hi, 0)], np.inf)
+        tol_lo = tol * np.maximum(1.0, np.where(np.isfinite(nu_lo), nu_lo, 1.0))
+        tol_hi = tol * np.maximum(1.0, np.where(np.isfinite(nu_hi), nu_hi, 1.0))
+        new = rows.copy()
+        s = rows == _INACTIVE
+        new[s & (r > u + su)] = _UPPER
+        new[s & (r < l - sl)] = _LOWER
+        s = rows == _UPPER
+        new[s & (y < -tol_hi)] = _INACTIVE
+        new[s & (y > nu_hi + tol_hi)] = _ELASTIC_HI
+        s = rows == _LOWER
+        new[s & (y > tol_lo)] = _INACTIVE
+        new[s & (y < -nu_lo - tol_lo)] = _ELASTIC_LO
+        s = rows == _EQUAL
+        new[s & (y > nu_hi + tol_hi)] = _ELASTIC_HI
+        new[s & (y < -nu_lo - tol_lo)] = _ELASTIC_LO
+        eq = np.isfinite(l) & (l == u)
+        back = np.where(eq, _EQUAL, _UPPER)
+        s = (rows == _ELASTIC_HI) & (r < u - su)
+        new[s] = back[s]
+        back = np.where(eq, _EQUAL, _LOWER)
+        s = (rows == _ELASTIC_LO) & (r > l + sl)
+        new[s] = back[s]
+        lb, ub = qp.lb[:nd], qp.ub[:nd]
+        slb = tol * np.maximum(1.0, np.abs(np.where(np.isfinite(lb), lb, 0.0)))
+        sub = tol * np.maximum(1.0, np.abs(np.where(np.isfinite(ub), ub, 0.0)))
+        nb = bounds.copy()
+        f = bounds == _FREE
+        nb[f & (d > ub + sub)] = _AT_UB
+        nb[f & (d < lb - slb)] = _AT_LB
+        tol_b = tol * max(1.0, float(np.max(np.abs(qp.c[:nd]), initial=0.0)))
+        nb[(bounds == _AT_UB) & (yb < -tol_b)] = _FREE
+        nb[(bounds == _AT_LB) & (yb > tol_b)] = _FREE
+        return new, nb
+
+    def full_solution(self, qp: QP, d, y, yb):
+        """z = (d, slacks) and the bound duals of all variables (QPResult convention)."""
+        nd = self.n_d
+        r = self._A_d(qp) @ d
+        n_s = qp.P.shape[0] - nd
+        s = np.zeros(n_s)
+        lo_i = np.nonzero(self.slack_lo >= 0)[0]
+        hi_i = np.nonzero(self.slack_hi >= 0)[0]
+        s[self.slack_lo[lo_i]] = np.maximum(qp.l[lo_i] - r[lo_i], 0.0)
+        s[self.slack_hi[hi_i]] = np.maximum(r[hi_i] - qp.u[hi_i], 0.0)
+        ys = np.zeros(n_s)
+        # slack stationarity: nu + sign*y + yb_s = 0 (sign +1 lifts, -1 lowers)
+        ys[self.slack_lo[lo_i]] = -(qp.c[nd + self.slack_lo[lo_i]] + y[lo_i])
+        ys[self.slack_hi[hi_i]] = -(qp.c[nd + self.slack_hi[hi_i]] - y[hi_i])
+        return np.concatenate([d, s]), np.concatenate([yb, ys])
