@@ -16,7 +16,8 @@ interior-point solve.  :class:`ActiveSetQP` therefore
    that are violated enter, those with multipliers of the wrong sign leave, rows
    whose multiplier exceeds the l1 weight turn elastic), for a few rounds,
 4. and falls back to the inner back end (Clarabel, OSQP, cvxpy) when that does not
-   settle; an inaccurate inner solution is polished by the same rounds.
+   settle (or the rounds diverge: more changes than in the round before), and
+   polishes the inner solution by the same rounds from its active set.
 
 The elastic slacks are not unknowns of the linear system: a row is inactive
 (multiplier 0), active (row at its bound, multiplier free within the l1 weight) or
@@ -101,18 +102,22 @@ class ActiveSetQP(QPBackend):
         if res.status not in ("solved", "inaccurate", "max_iterations"):
             self.forget()
             return res
+        # polish: the inner solution's active set, solved exactly (an interior-point
+        # solution of a degenerate QP spreads multipliers over weakly active rows;
+        # the SQP was measured to converge in 6 iterations from the polished vertex
+        # solutions against 13 from Clarabel's own on the Berlin wet-apex replan)
         rows, bounds = lay.classify(qp, res.z[: qp.n_d], res.y, res.y_bounds[: qp.n_d])
+        out = self._rounds(qp, rows, bounds)
+        n_lin += out[-1]
+        if out[0] is not None:
+            self.stats["polished"] += 1
+            return self._result(qp, out, n_lin + res.iterations, t0)
         if res.status == "solved":
             self._rows, self._bounds = rows, bounds
             return QPResult(
                 res.status, res.z, res.y, res.y_bounds, res.iterations + n_lin,
                 time.perf_counter() - t0,
             )  # fmt: skip
-        out = self._rounds(qp, rows, bounds)  # polish an inaccurate inner solution
-        n_lin += out[-1]
-        if out[0] is not None:
-            self.stats["polished"] += 1
-            return self._result(qp, out, n_lin + res.iterations, t0)
         self.forget()
         return QPResult(
             res.status, res.z, res.y, res.y_bounds, res.iterations + n_lin,
@@ -121,6 +126,11 @@ class ActiveSetQP(QPBackend):
 
     def _result(self, qp: QP, out, iterations: int, t0: float) -> QPResult:
         d, y, yb, rows, bounds, _ = out
+        # multipliers within the tolerance of the wrong sign are zero
+        y = np.where(rows == _LOWER, np.minimum(y, 0.0), y)
+        y = np.where(rows == _UPPER, np.maximum(y, 0.0), y)
+        yb = np.where(bounds == _AT_LB, np.minimum(yb, 0.0), yb)
+        yb = np.where(bounds == _AT_UB, np.maximum(yb, 0.0), yb)
         self._rows, self._bounds = rows, bounds
         z, y_bounds = self._layout.full_solution(qp, d, y, yb)
         return QPResult("solved", z, y, y_bounds, iterations, time.perf_counter() - t0)
@@ -129,16 +139,23 @@ class ActiveSetQP(QPBackend):
         """Primal-dual active-set rounds from (rows, bounds); (d, y, yb, rows, bounds,
         n_solves) when a guess verifies, else (None, ..., n_solves)."""
         lay = self._layout
+        n_changed = np.inf
         for k in range(self.max_rounds):
             sol = lay.solve(qp, rows, bounds, self.delta)
             if sol is None:
                 return None, None, None, None, None, k + 1
-            d, y, yb = sol
+            d, y, yb, rows, exact = sol
             new_rows, new_bounds = lay.update(qp, d, y, yb, rows, bounds, self.tol)
             if np.array_equal(new_rows, rows) and np.array_equal(new_bounds, bounds):
+                if not exact:
+                    break
                 return d, y, yb, rows, bounds, k + 1
+            changed = int(np.sum(new_rows != rows) + np.sum(new_bounds != bounds))
+            if changed > n_changed:
+                break  # the rounds diverge (measured: 35, 176, 1650, ... changes)
+            n_changed = changed
             rows, bounds = new_rows, new_bounds
-        return None, None, None, None, None, self.max_rounds
+        return None, None, None, None, None, k + 1
 
 
 def _bound_duals(qp: QP, z: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -226,19 +243,24 @@ class _KKTLayout:
         )
 
     def solve(self, qp: QP, rows: np.ndarray, bounds: np.ndarray, delta: float):
-        """(d, y, yb) of the equality-constrained QP on (rows, bounds), or None when
-        the factorisation fails."""
+        """(d, y, yb, rows, exact) of the equality-constrained QP on (rows, bounds),
+        rows as settled (see :meth:`_settle_fixed_rows`).  ``exact`` is False when
+        the system could not be solved to 1e-9 (dependent active rows with
+        incompatible targets): the regularised solution then still points the
+        next round the way (its large multipliers turn such rows elastic).  None
+        when the factorisation fails."""
         nd, m = self.n_d, self.m
         free = bounds == _FREE
-        active = (rows == _LOWER) | (rows == _UPPER) | (rows == _EQUAL)
         d_fix = np.where(bounds == _AT_LB, qp.lb[:nd], np.where(bounds == _AT_UB, qp.ub[:nd], 0.0))
+        A_d, P_d = self._A_d(qp), self._P_d(qp)
+        rows = self._settle_fixed_rows(qp, rows, free, A_d, d_fix)
+        active = (rows == _LOWER) | (rows == _UPPER) | (rows == _EQUAL)
         y_fix = np.zeros(m)
         y_fix[rows == _ELASTIC_LO] = -qp.c[nd + self.slack_lo[rows == _ELASTIC_LO]]
         y_fix[rows == _ELASTIC_HI] = qp.c[nd + self.slack_hi[rows == _ELASTIC_HI]]
         target = np.where(rows == _LOWER, qp.l, qp.u)
         target = np.where(active, target, 0.0)
         # right-hand side of the reduced system
-        A_d, P_d = self._A_d(qp), self._P_d(qp)
         Pdf = P_d @ d_fix + P_d.T @ d_fix - P_d.diagonal() * d_fix
         rhs_top = -qp.c[:nd] - Pdf - A_d.T @ y_fix
         rhs_top = np.where(free, rhs_top, d_fix)
@@ -271,14 +293,33 @@ class _KKTLayout:
                 x = x + self._solver.solve(r)
         except (ValueError, RuntimeError):
             return None
-        if not np.all(np.isfinite(x)) or res > 1e-9 * scale:
+        if not np.all(np.isfinite(x)):
             return None
+        exact = res <= 1e-9 * scale
         d, y = x[:nd], x[nd:]
         y = np.where(active, y, y_fix)
         Pd = P_d @ d + P_d.T @ d - P_d.diagonal() * d
         yb = -(Pd + qp.c[:nd] + A_d.T @ y)
         yb = np.where(free, 0.0, yb)
-        return d, y, yb
+        return d, y, yb, rows, exact
+
+    def _settle_fixed_rows(self, qp: QP, rows, free, A_d, d_fix):
+        """Rows guessed active whose variables are all fixed cannot be held at their
+        bound (the system would be singular): inactive when the fixed values satisfy
+        them, elastic (or inactive without a slack) when not."""
+        act = (rows == _LOWER) | (rows == _UPPER) | (rows == _EQUAL)
+        n_free = abs(A_d) @ free.astype(float)
+        stuck = act & (n_free == 0)
+        if not stuck.any():
+            return rows
+        rows = rows.copy()
+        r = A_d @ d_fix
+        below = stuck & (r < qp.l) & (self.slack_lo >= 0)
+        above = stuck & (r > qp.u) & (self.slack_hi >= 0)
+        rows[stuck] = _INACTIVE
+        rows[below] = _ELASTIC_LO
+        rows[above] = _ELASTIC_HI
+        return rows
 
     # ---- active sets ----------------------------------------------------------------------
     def classify(self, qp: QP, d, y, yb):

@@ -214,9 +214,15 @@ class SQPSolver:
         lbw, ubw = nlp.lbw, nlp.ubw
         lam_x = -r
         need_lo = lam_x < 0.0
-        bound_ok = np.where(need_lo, np.isfinite(lbw), np.isfinite(ubw)) | (r == 0.0)
-        dual = np.where(bound_ok, 0.0, np.abs(r))
         dist_b = np.where(need_lo, w - lbw, ubw - w)
+        # a residual is a bound multiplier where its bound is finite and near enough
+        # that the complementarity error |r|*dist is below the dual error |r|; a tiny
+        # residual on a variable far from a finite bound is a dual error, not a huge
+        # complementarity (measured: 1e-8 against a bound 1e20 away reported 1e12)
+        bound_ok = (
+            np.where(need_lo, np.isfinite(lbw), np.isfinite(ubw)) & (np.abs(dist_b) <= 1.0)
+        ) | (r == 0.0)
+        dual = np.where(bound_ok, 0.0, np.abs(r))
         compl_b = np.where(bound_ok, np.abs(lam_x) * np.minimum(np.abs(dist_b), 1e20), 0.0)
         lam_x = np.where(bound_ok, lam_x, 0.0)
         lo, hi = nlp.lbg.reshape(n, ngs), nlp.ubg.reshape(n, ngs)
@@ -229,8 +235,8 @@ class SQPSolver:
             0.0,
             np.where(
                 lam > 0,
-                lam * np.minimum(np.abs(dist_hi), 1e20),
-                -lam * np.minimum(np.abs(dist_lo), 1e20),
+                lam * np.where(np.isfinite(hi), np.abs(dist_hi), 0.0),
+                -lam * np.where(np.isfinite(lo), np.abs(dist_lo), 0.0),
             ),
         )
         # multipliers of the wrong sign for a one-sided row are dual infeasibility
