@@ -16,7 +16,7 @@ interior-point solve.  :class:`ActiveSetQP` therefore
    that are violated enter, those with multipliers of the wrong sign leave, rows
    whose multiplier exceeds the l1 weight turn elastic), for a few rounds,
 4. and falls back to the inner back end (Clarabel, OSQP, cvxpy) when that does not
-   settle (or the rounds diverge: more changes than in the round before), and
+   settle (or the rounds diverge: twice the changes of the round before), and
    polishes the inner solution by the same rounds from its active set.
 
 The elastic slacks are not unknowns of the linear system: a row is inactive
@@ -50,8 +50,12 @@ class ActiveSetQP(QPBackend):
     Args:
         inner: the back end that solves a QP whose active set is not known.
         max_rounds: active-set updates tried before falling back.
-        tol: primal and dual tolerance of the verification (absolute, the QP's
-            scaled units; a scale of max(1, |bound|) or max(1, nu) applies).
+        tol_primal, tol_dual: tolerances of the verification (absolute, the QP's
+            scaled units; a scale of max(1, |bound|) or max(1, nu) applies).  A
+            multiplier may have the wrong sign by tol_dual (it is then zeroed): the
+            regularised solves leave noise of ~1e-7 on the multipliers of weakly
+            active rows, and a tighter test made those rows flip in and out for
+            ever (measured on a Berlin window).
         delta: regularisation of the multiplier block for the factorisation; the
             solution is refined against the unregularised system.
 
@@ -63,7 +67,8 @@ class ActiveSetQP(QPBackend):
         self,
         inner: QPBackend,
         max_rounds: int = 6,
-        tol: float = 1e-9,
+        tol_primal: float = 1e-9,
+        tol_dual: float = 1e-7,
         delta: float = 1e-10,
     ):
         import qdldl  # noqa: F401  (an import error surfaces at construction)
@@ -71,7 +76,7 @@ class ActiveSetQP(QPBackend):
         self.inner = inner
         self.name = f"{inner.name}+active-set"
         self.max_rounds = int(max_rounds)
-        self.tol = float(tol)
+        self.tol_primal, self.tol_dual = float(tol_primal), float(tol_dual)
         self.delta = float(delta)
         self._layout: _KKTLayout | None = None
         self._rows: np.ndarray | None = None
@@ -129,7 +134,8 @@ class ActiveSetQP(QPBackend):
         # multipliers within the tolerance of the wrong sign are zero
         y = np.where(rows == _LOWER, np.minimum(y, 0.0), y)
         y = np.where(rows == _UPPER, np.maximum(y, 0.0), y)
-        yb = np.where(bounds == _AT_LB, np.minimum(yb, 0.0), yb)
+        pinned = qp.lb[: qp.n_d] == qp.ub[: qp.n_d]
+        yb = np.where((bounds == _AT_LB) & ~pinned, np.minimum(yb, 0.0), yb)
         yb = np.where(bounds == _AT_UB, np.maximum(yb, 0.0), yb)
         self._rows, self._bounds = rows, bounds
         z, y_bounds = self._layout.full_solution(qp, d, y, yb)
@@ -140,22 +146,45 @@ class ActiveSetQP(QPBackend):
         n_solves) when a guess verifies, else (None, ..., n_solves)."""
         lay = self._layout
         n_changed = np.inf
+        seen: set[bytes] = set()
         for k in range(self.max_rounds):
             sol = lay.solve(qp, rows, bounds, self.delta)
             if sol is None:
                 return None, None, None, None, None, k + 1
             d, y, yb, rows, exact = sol
-            new_rows, new_bounds = lay.update(qp, d, y, yb, rows, bounds, self.tol)
+            seen.add(rows.tobytes() + bounds.tobytes())
+            new_rows, new_bounds, row_score, bound_score = lay.update(
+                qp, d, y, yb, rows, bounds, self.tol_primal, self.tol_dual
+            )
             if np.array_equal(new_rows, rows) and np.array_equal(new_bounds, bounds):
                 if not exact:
                     break
                 return d, y, yb, rows, bounds, k + 1
             changed = int(np.sum(new_rows != rows) + np.sum(new_bounds != bounds))
-            if changed > n_changed:
+            if changed > max(2 * n_changed, 20):
                 break  # the rounds diverge (measured: 35, 176, 1650, ... changes)
+            if new_rows.tobytes() + new_bounds.tobytes() in seen:
+                # a cycle (measured on a window's pinned entry: two rows and a bound
+                # flipping together): make only the most violated change
+                new_rows, new_bounds = _one_change(
+                    rows, bounds, new_rows, new_bounds, row_score, bound_score
+                )
             n_changed = changed
             rows, bounds = new_rows, new_bounds
         return None, None, None, None, None, k + 1
+
+
+def _one_change(rows, bounds, new_rows, new_bounds, row_score, bound_score):
+    """(rows, bounds) with only the change of the largest score applied."""
+    rs = np.where(new_rows != rows, row_score, -np.inf)
+    bs = np.where(new_bounds != bounds, bound_score, -np.inf)
+    rows, bounds = rows.copy(), bounds.copy()
+    i, j = int(np.argmax(rs)), int(np.argmax(bs))
+    if rs[i] >= bs[j]:
+        rows[i] = new_rows[i]
+    else:
+        bounds[j] = new_bounds[j]
+    return rows, bounds
 
 
 def _bound_duals(qp: QP, z: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -347,11 +376,13 @@ class _KKTLayout:
         bounds = np.full(nd, _FREE)
         bounds[bl] = _AT_LB
         bounds[bu & ~bl] = _AT_UB
+        bounds[lb == ub] = _AT_LB  # pinned (a window's ends): fixed, either sign
         return rows, bounds
 
-    def update(self, qp: QP, d, y, yb, rows, bounds, tol: float):
-        """One primal-dual active-set update; unchanged states mean (d, y, yb) is
-        the QP's solution."""
+    def update(self, qp: QP, d, y, yb, rows, bounds, tol: float, tol_dual: float):
+        """One primal-dual active-set update: (rows, bounds, row_score, bound_score),
+        the scores measuring how far each state's condition is violated; unchanged
+        states mean (d, y, yb) is the QP's solution."""
         nd = self.n_d
         r = self._A_d(qp) @ d
         l, u = qp.l, qp.u
@@ -359,8 +390,8 @@ class _KKTLayout:
         su = tol * np.maximum(1.0, np.abs(np.where(np.isfinite(u), u, 0.0)))
         nu_lo = np.where(self.slack_lo >= 0, qp.c[nd + np.maximum(self.slack_lo, 0)], np.inf)
         nu_hi = np.where(self.slack_hi >= 0, qp.c[nd + np.maximum(self.slack_hi, 0)], np.inf)
-        tol_lo = tol * np.maximum(1.0, np.where(np.isfinite(nu_lo), nu_lo, 1.0))
-        tol_hi = tol * np.maximum(1.0, np.where(np.isfinite(nu_hi), nu_hi, 1.0))
+        tol_lo = tol_dual * np.maximum(1.0, np.where(np.isfinite(nu_lo), nu_lo, 1.0))
+        tol_hi = tol_dual * np.maximum(1.0, np.where(np.isfinite(nu_hi), nu_hi, 1.0))
         new = rows.copy()
         s = rows == _INACTIVE
         new[s & (r > u + su)] = _UPPER
@@ -388,10 +419,29 @@ class _KKTLayout:
         f = bounds == _FREE
         nb[f & (d > ub + sub)] = _AT_UB
         nb[f & (d < lb - slb)] = _AT_LB
-        tol_b = tol * max(1.0, float(np.max(np.abs(qp.c[:nd]), initial=0.0)))
+        tol_b = tol_dual * max(1.0, float(np.max(np.abs(qp.c[:nd]), initial=0.0)))
         nb[(bounds == _AT_UB) & (yb < -tol_b)] = _FREE
         nb[(bounds == _AT_LB) & (yb > tol_b)] = _FREE
-        return new, nb
+        nb[lb == ub] = _AT_LB
+        # how strongly each state is violated (for choosing one change in a cycle)
+        prim = np.maximum(np.maximum(l - r, r - u), 0.0)
+        back_in = np.where(rows == _ELASTIC_HI, u - r, np.where(rows == _ELASTIC_LO, r - l, 0.0))
+        dual = np.select(
+            [rows == _UPPER, rows == _LOWER, rows == _EQUAL],
+            [
+                np.maximum(-y, y - nu_hi),
+                np.maximum(y, -y - nu_lo),
+                np.maximum(y - nu_hi, -y - nu_lo),
+            ],
+            0.0,
+        )
+        row_score = np.where(rows == _INACTIVE, prim, np.maximum(dual, back_in))
+        bound_score = np.select(
+            [bounds == _FREE, bounds == _AT_UB, bounds == _AT_LB],
+            [np.maximum(d - ub, lb - d), -yb, yb],
+            0.0,
+        )
+        return new, nb, row_score, bound_score
 
     def full_solution(self, qp: QP, d, y, yb):
         """z = (d, slacks) and the bound duals of all variables (QPResult convention)."""
