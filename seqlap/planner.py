@@ -283,6 +283,7 @@ class Planner:
             lam_g = res.lam_g
             stats = {"kkt": res.kkt, "qp_iterations": res.qp_iterations, "timings": res.timings}
             stats["history"] = res.history
+            stats["qp_layer"] = res.qp_layer
         else:
             lam_x = None
             if lam is not None and self._last is not None:

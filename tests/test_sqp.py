@@ -61,6 +61,11 @@ def test_warm_replan_converges_superlinearly_to_ipopt(setup) -> None:
     assert max(nlp.violation(res.w, params1)) < 1e-6
     # the last accepted steps use the augmented (exact) reduced Hessian
     assert any(h["rho"] > 0 for h in res.history[-3:])
+    # every QP went through the active-set layer, and near the solution it solved
+    # them from the last active set without the back end
+    layer = res.qp_layer
+    assert layer["warm"] + layer["rounds"] + layer["inner"] >= res.iterations
+    assert layer["warm"] + layer["rounds"] >= 1
 
 
 def test_qp_pattern_is_fixed_with_coupling(setup) -> None:

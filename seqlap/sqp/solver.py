@@ -124,6 +124,10 @@ class SQPResult:
         kkt: final residuals (``primal``, ``dual``, ``compl``).
         history: one dict per iteration (the iteration log).
         timings: seconds per phase, summed over iterations.
+        qp_layer: with ``active_set``, how this solve's QPs were solved: ``warm``
+            (the remembered active set verified at once), ``rounds`` (after
+            active-set rounds), ``inner`` (the back end was called), ``polished``
+            (the back end's solution made exact on its active set).
     """
 
     status: str
@@ -136,6 +140,7 @@ class SQPResult:
     kkt: dict[str, float]
     history: list[dict[str, Any]]
     timings: dict[str, float]
+    qp_layer: dict[str, int] = field(default_factory=dict)
 
 
 class SQPSolver:
@@ -269,6 +274,7 @@ class SQPSolver:
         nlp, lin_ = self.nlp, self.lin
         n, na, ngs = nlp.n_intervals, lin_.na, nlp.n_g_stage
         t_start = time.perf_counter()
+        layer0 = dict(getattr(self.backend, "stats", {}))
         P = np.asarray(params, dtype=float)
         w = np.clip(np.asarray(w0, dtype=float).copy(), nlp.lbw, nlp.ubw)
         if lam_g0 is not None:
@@ -426,6 +432,7 @@ class SQPSolver:
             kkt=kkt,
             history=history,
             timings=timings,
+            qp_layer={k: v - layer0[k] for k, v in getattr(self.backend, "stats", {}).items()},
         )
 
     def _penalty(self, nu: float, lam_o: np.ndarray, lam_local: np.ndarray) -> float:
