@@ -260,11 +260,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ds", type=float, default=3.0, help="grid step (m), default 3")
     parser.add_argument("--repeats", type=int, default=3, help="runs per timing (median)")
     parser.add_argument(
-        "--qp", default=",".join(SQP_BACKENDS), help="SQP back ends, comma separated"
+        "--qp",
+        default=None,
+        help=f"SQP back ends, comma separated (default {','.join(SQP_BACKENDS)}; with "
+        "--quick clarabel,cvxpy: OSQP fails on these QPs after minutes of iterations)",
     )
     parser.add_argument("--sqp-iter", type=int, default=100, help="SQP iteration limit")
     parser.add_argument("--only", default="cold,scenarios", help="cold and/or scenarios")
     args = parser.parse_args(argv)
+    if args.qp is None:
+        args.qp = "clarabel,cvxpy" if args.quick else ",".join(SQP_BACKENDS)
     backends = tuple(b for b in args.qp.split(",") if b)
     rows: list[Row] = []
     if args.quick:
