@@ -87,3 +87,20 @@ def test_qp_pattern_is_fixed_with_coupling(setup) -> None:
         blk = P[(n - 1) * na : n * na, 0:na]
         assert np.allclose(blk, lin.C[-1] + sqp.Q_aa.toarray()[(n - 1) * na : n * na, 0:na])
         assert np.linalg.eigvalsh(P[: st.n_d, : st.n_d])[0] > 0.0
+
+
+def test_objective_step_rule(setup) -> None:
+    """A merit-rejected step is taken only when nearly feasible and the objective
+    falls as the model predicts."""
+    nlp, _, params0, ref0, _, _ = setup
+    sqp = _sqp(nlp, max_iter=0)
+    f0, g = sqp._values_at(ref0.w, params0)
+    kkt = {"primal": 0.0}
+    assert sqp._objective_step(f0, f0 - 1e-3, g, 1e-2, kkt)
+    assert not sqp._objective_step(f0, f0 + 1e-6, g, 1e-2, kkt)  # objective rose
+    assert not sqp._objective_step(f0, f0 - 1e-3, g, -1e-2, kkt)  # no predicted decrease
+    g_bad = g.copy()
+    g_bad[3, 0] += 10 * sqp.options.max_violation_f_step  # a collocation row (equality)
+    assert not sqp._objective_step(f0, f0 - 1e-3, g_bad, 1e-2, kkt)
+    off = _sqp(nlp, max_iter=0, max_violation_f_step=0.0)
+    assert not off._objective_step(f0, f0 - 1e-3, g, 1e-2, kkt)

@@ -79,6 +79,10 @@ class SQPOptions:
             violation of 9e-5 that the merit rejected).
         penalty_decrease: let the l1 weight come down (halving) when it is more than
             4x what the multipliers need.
+        max_violation_f_step: largest row violation (NLP units) at which a step
+            that the merit rejects is still taken for its objective decrease (a
+            filter-like rule against the trust region's crawl near a solution;
+            0 switches it off); see :meth:`SQPSolver._objective_step`.
         active_set: solve each QP first on the last QP's active set (one sparse
             LDL', verified; :mod:`seqlap.sqp.active_set`), the back end only when
             that guess does not verify within a few active-set rounds.
@@ -106,6 +110,7 @@ class SQPOptions:
     soc_max: int = 2
     penalty_decrease: bool = True
     active_set: bool = True
+    max_violation_f_step: float = 1e-3
     qp_settings: dict[str, Any] = field(default_factory=dict)
     callback: Callable[[dict[str, Any]], None] | None = None
 
@@ -339,6 +344,7 @@ class SQPSolver:
             r_lin = qp.A[:, : self.structure.n_d] @ d
             viol_lin = float(np.sum(np.maximum(qp.l - r_lin, 0.0) + np.maximum(r_lin - qp.u, 0.0)))
             pred = -quad + nu_pen * (viol0_sum - viol_lin)
+            pred_f = -quad
             if lin.H_exact is not None:
                 # the augmentation credits 0.5*rho*(|r_A|^2 - |J_A d + r_A|^2) to the
                 # model; predict with the exact (unaugmented) quadratic instead
@@ -348,6 +354,7 @@ class SQPSolver:
                     + 0.5 * d @ (self.Q_aa @ d)
                 )
                 pred_x = -quad_x + nu_pen * (viol0_sum - viol_lin)
+                pred_f = -quad_x
                 if pred_x > 0.0:
                     pred = pred_x
             w_trial = self._step(w, dm, lin)
@@ -393,6 +400,11 @@ class SQPSolver:
                         break
             timings["merit"] += time.perf_counter() - t_m
             accepted = ratio >= opt.eta and np.isfinite(phi_t)
+            if not accepted and self._objective_step(lin.f, f_t, g_t, pred_f, kkt):
+                # nearly feasible, the objective falls as predicted: accept although
+                # the l1 merit rose (see SQPOptions.max_violation_f_step)
+                w_trial = self._step(w, dm, lin)
+                accepted, note = True, "f-step"
             record = self._record(it, lin.f, kkt, step_inf, radius, res, ratio, note)
             record["penalty"] = nu_pen
             record["pred"], record["ared"] = pred, ared
@@ -404,7 +416,10 @@ class SQPSolver:
                 lam_o = res.y.reshape(n, lin_.n_o)
                 z_warm, y_warm = res.z, res.y
                 need_lin = True
-                if ratio > 0.5 and step_inf >= 0.99 * radius:
+                if note == "f-step":
+                    if step_inf >= 0.99 * radius:
+                        radius = min(2.0 * radius, opt.radius_max)
+                elif ratio > 0.5 and step_inf >= 0.99 * radius:
                     radius = min(2.0 * radius, opt.radius_max)
                 elif ratio < 0.25:
                     radius = max(0.5 * step_inf, opt.radius_min)
@@ -455,6 +470,26 @@ class SQPSolver:
             # multipliers of 5) and rejects good steps on second-order violations
             return max(target, 0.5 * nu)
         return min(max(nu, target), self.options.penalty_max)
+
+    def _objective_step(self, f0: float, f_t: float, g_t: np.ndarray, pred_f: float, kkt) -> bool:
+        """Whether a step the merit rejected is taken for its objective decrease.
+
+        Near a solution the l1 merit sums the second-order violation of every
+        row of the lap (measured on the cold Berlin solve: 1e-4 from the yaw
+        collocation rows for a step of 2e-3, against a predicted decrease of 4e-5),
+        so it rejects steps that a filter would take and the trust region crawls.
+        Such a step is taken when the model predicts an objective decrease, the
+        objective falls by at least eta of it, and no row or bound is violated by
+        more than ``max_violation_f_step``: the next linearisation restores
+        feasibility to second order.
+        """
+        opt = self.options
+        if opt.max_violation_f_step <= 0.0 or not (pred_f > 0.0 and np.isfinite(f_t)):
+            return False
+        if f_t > f0 - opt.eta * pred_f:
+            return False
+        viol_t = float(np.max(self._violation(g_t), initial=0.0))
+        return viol_t <= max(opt.max_violation_f_step, kkt["primal"])
 
     def _final_status(self, kkt: dict[str, float], radius: float) -> str:
         opt = self.options
