@@ -1,0 +1,97 @@
+"""Cold solves of every shared track with default settings: SQP against IPOPT.
+
+    python benchmarks/all_tracks.py [--qp clarabel] [--ds 3] [--tracks A,B,...]
+                                    [--max-length-m L]
+
+For each track (shortest first): devbot, double track, mu = 1, the track's default
+preparation at ``--ds``; IPOPT and the SQP each solve from the same initial guess.
+One row per track with the length, both lap times and their difference (s and %),
+iterations, solve wall times (builds excluded) and the time ratio SQP / IPOPT.  Rows
+are printed and written to ``benchmarks/results/all_tracks.md`` as they finish, so a
+partial run still leaves its table.  Needs ``../shared/data``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from reference.ipopt import IpoptSolver
+from seqlap.collocation import build_nlp
+from seqlap.friction import FrictionMap
+from seqlap.guess import initial_guess
+from seqlap.model import build_model
+from seqlap.sqp.solver import SQPOptions, SQPSolver
+from seqlap.track import Track
+from seqlap.vehicle import load_vehicle
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+OUT = Path(__file__).resolve().parent / "results" / "all_tracks.md"
+HEAD = (
+    "| track | length (m) | N | IPOPT status | IPOPT lap (s) | SQP status | SQP lap (s) "
+    "| SQP - IPOPT (s) | (%) | iterations IPOPT / SQP | time IPOPT (s) | time SQP (s) "
+    "| SQP / IPOPT |\n" + "| --- " * 13 + "|"
+)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--qp", default="clarabel")
+    parser.add_argument("--ds", type=float, default=3.0)
+    parser.add_argument("--tracks", default="", help="comma-separated track names (stems)")
+    parser.add_argument("--max-length-m", type=float, default=float("inf"))
+    args = parser.parse_args(argv)
+    paths = sorted((DATA / "tracks").glob("*.csv"))
+    if not paths:
+        print(f"all_tracks: no tracks at {DATA / 'tracks'}", file=sys.stderr)
+        return 2
+    wanted = {t for t in args.tracks.split(",") if t}
+    tracks = []
+    for path in paths:
+        if wanted and path.stem not in wanted:
+            continue
+        track = Track.from_csv(path, ds_m=args.ds)
+        if track.summary()["length_m"] <= args.max_length_m:
+            tracks.append(track)
+    tracks.sort(key=lambda t: t.summary()["length_m"])
+    vehicle = load_vehicle("devbot")
+    rows = [HEAD]
+    print(HEAD, flush=True)
+    for track in tracks:
+        nlp = build_nlp(track, build_model(vehicle, "double_track"))
+        params = nlp.fit_friction(track, FrictionMap.constant(1.0))[0]
+        w0 = initial_guess(nlp, params)
+        ipopt = IpoptSolver(nlp)  # builds (and JIT-compiles) outside the timing
+        t0 = time.perf_counter()
+        ref = ipopt.solve(params, w0)
+        t_ipopt = time.perf_counter() - t0
+        sqp = SQPSolver(nlp, SQPOptions(qp=args.qp))
+        t0 = time.perf_counter()
+        res = sqp.solve(params, w0)
+        t_sqp = time.perf_counter() - t0
+        lap_i, lap_s = nlp.lap_time(ref.w, params), nlp.lap_time(res.w, params)
+        length = track.summary()["length_m"]
+        row = (
+            f"| {track.name} | {length:.0f} | {nlp.n_intervals} | {ref.status} | {lap_i:.3f} "
+            f"| {res.status} | {lap_s:.3f} | {lap_s - lap_i:+.4f} | "
+            f"{100 * (lap_s - lap_i) / lap_i:+.3f} | {ref.iterations} / {res.iterations} "
+            f"| {t_ipopt:.1f} | {t_sqp:.1f} | {t_sqp / t_ipopt:.2f} |"
+        )
+        rows.append(row)
+        print(row, flush=True)
+        note = (
+            f"\ndevbot, double track, mu = 1, ds {args.ds} m, SQP back end {args.qp}; "
+            f"{len(rows) - 1} of {len(tracks)} tracks done. Command: python "
+            "benchmarks/all_tracks.py"
+            + (f" --tracks {args.tracks}" if wanted else "")
+            + (f" --max-length-m {args.max_length_m:g}" if args.max_length_m < 1e9 else "")
+            + "\n"
+        )
+        OUT.write_text("\n".join(rows) + "\n" + note)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
