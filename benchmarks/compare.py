@@ -68,6 +68,15 @@ class Row:
     time_s: float
     diff_s: float = float("nan")
     ratio: float = float("nan")
+    viol: float = float("nan")  # largest row or bound violation of the solution
+    line_dev_m: float = float("nan")  # max |n - n of IPOPT cold| over the lap [m]
+
+
+def _quality(row: Row, nlp, w, params, w_ref) -> Row:
+    """Fill the row's violation and its race line's distance to IPOPT cold's."""
+    row.viol = max(nlp.violation(w, params))
+    row.line_dev_m = float(np.max(np.abs(nlp.unpack(w)["n"] - nlp.unpack(w_ref)["n"])))
+    return row
 
 
 class Problem:
@@ -105,11 +114,16 @@ def cold_rows(case: str, prob: Problem, friction: FrictionMap, repeats: int) -> 
     rows = []
     res, t = _median_run(lambda: prob.ipopt.solve(params, w0), repeats)
     ref = prob.nlp.lap_time(res.w, params)
-    rows.append(Row(case, "ipopt", res.status, ref, res.iterations, t))
+    rows.append(
+        _quality(
+            Row(case, "ipopt", res.status, ref, res.iterations, t), prob.nlp, res.w, params, res.w
+        )
+    )
     for name, solver in prob.sqp.items():
         r, t = _median_run(lambda s=solver: s.solve(params, w0), repeats)
         lap = prob.nlp.lap_time(r.w, params)
-        rows.append(Row(case, f"sqp-{name}", r.status, lap, r.iterations, t, lap - ref))
+        row = Row(case, f"sqp-{name}", r.status, lap, r.iterations, t, lap - ref)
+        rows.append(_quality(row, prob.nlp, r.w, params, res.w))
     rows[0].diff_s = 0.0
     return rows
 
@@ -127,6 +141,7 @@ def replan_rows(
     cold = prob.ipopt.solve(p1, initial_guess(prob.nlp, p1))
     ref = prob.nlp.lap_time(cold.w, p1)
     rows = [Row(case, "ipopt", cold.status, ref, cold.iterations, cold.solve_time_s, 0.0)]
+    _quality(rows[0], prob.nlp, cold.w, p1, cold.w)
 
     def warm_ipopt():
         params = prob.params(before.patched(update))
@@ -134,7 +149,8 @@ def replan_rows(
 
     res, t = _median_run(warm_ipopt, repeats)
     lap = prob.nlp.lap_time(res.w, p1)
-    rows.append(Row(case, "ipopt-warm", res.status, lap, res.iterations, t, lap - ref))
+    row = Row(case, "ipopt-warm", res.status, lap, res.iterations, t, lap - ref)
+    rows.append(_quality(row, prob.nlp, res.w, p1, cold.w))
     centre = _update_location(prob.track, update)
     if centre is not None:
         win = make_window(prob.nlp, centre - WINDOW_LEAD_M, WINDOW_LENGTH_M)
@@ -159,7 +175,8 @@ def replan_rows(
             viol = max(prob.nlp.violation(w_st, p1))
             status = r.status if viol <= 1e-6 else f"{r.status} (lap viol {viol:.1e})"
             row_label = f"{label}-window {WINDOW_LENGTH_M:.0f} m"
-            rows.append(Row(case, row_label, status, lap, r.iterations, t, lap - ref))
+            row = Row(case, row_label, status, lap, r.iterations, t, lap - ref)
+            rows.append(_quality(row, prob.nlp, w_st, p1, cold.w))
     for name, solver in prob.sqp.items():
 
         def warm_sqp(s=solver):
@@ -168,7 +185,8 @@ def replan_rows(
 
         r, t = _median_run(warm_sqp, repeats)
         lap = prob.nlp.lap_time(r.w, p1)
-        rows.append(Row(case, f"sqp-{name}", r.status, lap, r.iterations, t, lap - ref))
+        row = Row(case, f"sqp-{name}", r.status, lap, r.iterations, t, lap - ref)
+        rows.append(_quality(row, prob.nlp, r.w, p1, cold.w))
     return rows
 
 
@@ -202,20 +220,32 @@ def write_outputs(rows: list[Row], stem: str, note: str) -> str:
     RESULTS.mkdir(parents=True, exist_ok=True)
     head = (
         "| case | solver | status | lap time (s) | vs IPOPT cold (s) | iterations | time (s) "
-        "| time / IPOPT warm |"
+        "| time / IPOPT warm | max violation | line vs IPOPT cold (m) |"
     )
-    lines = [head, "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [head, "| --- " * 10 + "|"]
     for r in rows:
         lines.append(
             f"| {r.case} | {r.solver} | {r.status} | {r.lap_time_s:.3f} | {r.diff_s:+.4f} | "
-            f"{r.iterations} | {r.time_s:.2f} | {r.ratio:.2f} |"
+            f"{r.iterations} | {r.time_s:.2f} | {r.ratio:.2f} | {r.viol:.1e} | "
+            f"{r.line_dev_m:.3f} |"
         )
     table = "\n".join(lines) + "\n\n" + note + "\n"
     (RESULTS / f"{stem}.md").write_text(table)
     with open(RESULTS / f"{stem}.csv", "w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(
-            ["case", "solver", "status", "lap_time_s", "diff_s", "iterations", "time_s", "ratio"]
+            [
+                "case",
+                "solver",
+                "status",
+                "lap_time_s",
+                "diff_s",
+                "iterations",
+                "time_s",
+                "ratio",
+                "max_violation",
+                "line_dev_m",
+            ]
         )
         for r in rows:
             writer.writerow(
@@ -228,6 +258,8 @@ def write_outputs(rows: list[Row], stem: str, note: str) -> str:
                     r.iterations,
                     r.time_s,
                     r.ratio,
+                    r.viol,
+                    r.line_dev_m,
                 ]
             )
     import matplotlib
