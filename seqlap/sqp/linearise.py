@@ -43,7 +43,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from seqlap.collocation import DEGREE, CollocationNLP
 from seqlap.errors import InputError, SeqlapError
@@ -181,10 +180,22 @@ class Linearizer:
         c_d = (k * na + ib).ravel()
         r_c = (k * na + ia).ravel()
         c_c = (((k + 1) % n) * na + ib).ravel()
-        self._pd_rows = np.concatenate([r_d, r_c, c_c])
-        self._pd_cols = np.concatenate([c_d, c_c, r_c])
         nd = n * na
-        self._Q_aa = sp.csc_matrix((nd, nd)) if Q_aa is None else sp.csc_matrix(Q_aa)
+        Q = (sp.csc_matrix((nd, nd)) if Q_aa is None else sp.csc_matrix(Q_aa)).tocoo()
+        # upper triangle of blockdiag(H) + couplings + Q_aa on a fixed CSC pattern:
+        # entry e of [H blocks, C, C', Q] lands at data position _pd_pos[e]
+        rows = np.concatenate([r_d, r_c, c_c, Q.row])
+        cols = np.concatenate([c_d, c_c, r_c, Q.col])
+        self._pd_upper = rows <= cols
+        self._Q_vals = Q.data
+        key = cols[self._pd_upper].astype(np.int64) * nd + rows[self._pd_upper]
+        uniq, self._pd_pos = np.unique(key, return_inverse=True)
+        self._pd_indices = (uniq % nd).astype(np.int32)
+        self._pd_indptr = np.concatenate(
+            [[0], np.cumsum(np.bincount(uniq // nd, minlength=nd))]
+        ).astype(np.int32)
+        self._pd_shape = (nd, nd)
+        self._pd_ldl = None
 
     def evaluate(self, w: np.ndarray, P: np.ndarray, lam_other: np.ndarray) -> Linearisation:
         """Linearise at scaled ``w`` with stage parameters ``P`` (N, n_p) and the
@@ -336,23 +347,25 @@ class Linearizer:
 
     def _positive_definite(self, Hd: np.ndarray, C: np.ndarray) -> bool:
         """Whether blockdiag(Hd) + coupling C (k, k+1) + Q_aa is positive definite:
-        LDL' in the natural (block-banded) order without pivoting, all pivots > 0."""
-        vals = np.concatenate([Hd.ravel(), C.ravel(), C.ravel()])
-        nd = Hd.shape[0] * self.na
-        M = sp.csc_matrix((vals, (self._pd_rows, self._pd_cols)), shape=(nd, nd)) + self._Q_aa
+        a sparse LDL' (``qdldl``, fill-reducing order, symbolic analysis once) with
+        all pivots positive.  (SuperLU in the natural order took 0.43 s of a
+        6-iteration Berlin replan.)"""
+        import qdldl
+
+        vals = np.concatenate([Hd.ravel(), C.ravel(), C.ravel(), self._Q_vals])
+        data = np.bincount(
+            self._pd_pos, weights=vals[self._pd_upper], minlength=self._pd_indices.size
+        )
+        M = sp.csc_matrix((data, self._pd_indices, self._pd_indptr), shape=self._pd_shape)
         try:
-            lu = spla.splu(
-                M.tocsc(),
-                permc_spec="NATURAL",
-                diag_pivot_thresh=0.0,
-                options={"SymmetricMode": True},
-            )
-        except RuntimeError:  # exactly singular
+            if self._pd_ldl is None:
+                self._pd_ldl = qdldl.Solver(M, upper=True)
+            else:
+                self._pd_ldl.update(M, upper=True)
+            piv = self._pd_ldl.factors()[1]
+        except (ValueError, RuntimeError):  # a zero pivot
             return False
-        if not np.array_equal(lu.perm_r, np.arange(nd)):
-            return False
-        piv = lu.U.diagonal()
-        return bool(np.all(piv > 1e-12 * np.max(np.abs(piv))))
+        return bool(np.all(piv > 1e-12 * np.max(np.abs(piv), initial=0.0)))
 
 
 def _clip_eigenvalues(H: np.ndarray, min_eig: float) -> tuple[np.ndarray, int]:
