@@ -15,7 +15,7 @@ import scipy.sparse as sp
 
 from seqlap.sqp.active_set import ActiveSetQP
 from seqlap.sqp.backends import make_backend
-from seqlap.sqp.qp import QPStructure
+from seqlap.sqp.qp import QPStructure, sym_matvec
 
 N, NA, NO = 40, 5, 6
 
@@ -40,8 +40,7 @@ def _data(rng, scale=1.0):
 
 
 def _objective(qp, z):
-    Pz = qp.P @ z + qp.P.T @ z - qp.P.diagonal() * z
-    return 0.5 * z @ Pz + qp.c @ z
+    return 0.5 * z @ sym_matvec(qp.P, z) + qp.c @ z
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -64,8 +63,7 @@ def test_active_set_matches_clarabel_and_warm_starts(seed) -> None:
     )
     assert np.max(np.abs(a0.z[: st.n_d] - r0.z[: st.n_d])) < 1e-5
     # duals in the back ends' convention: P z + c + A'y + y_b = 0
-    Pz = qp.P @ a0.z + qp.P.T @ a0.z - qp.P.diagonal() * a0.z
-    assert np.max(np.abs(Pz + qp.c + qp.A.T @ a0.y + a0.y_bounds)) < 1e-7
+    assert np.max(np.abs(sym_matvec(qp.P, a0.z) + qp.c + qp.A.T @ a0.y + a0.y_bounds)) < 1e-7
     # a slightly different QP (the next SQP iteration): solved from the active set
     inner_before = asq.stats["inner"]
     qp1 = st.build(H, q + 1e-4 * rng.standard_normal(q.size), J, g, -box, box, 5.0, C)

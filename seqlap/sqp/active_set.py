@@ -36,7 +36,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from seqlap.sqp.backends import QPBackend, QPResult
-from seqlap.sqp.qp import QP
+from seqlap.sqp.qp import QP, sym_matvec
 
 # row states
 _INACTIVE, _LOWER, _UPPER, _EQUAL, _ELASTIC_LO, _ELASTIC_HI = range(6)
@@ -189,8 +189,7 @@ def _one_change(rows, bounds, new_rows, new_bounds, row_score, bound_score):
 
 def _bound_duals(qp: QP, z: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Step-bound duals implied by stationarity at (z, y): -(P z + c + A' y) on d."""
-    Pz = qp.P @ z + qp.P.T @ z - qp.P.diagonal() * z
-    return -(Pz + qp.c + qp.A.T @ y)[: qp.n_d]
+    return -(sym_matvec(qp.P, z) + qp.c + qp.A.T @ y)[: qp.n_d]
 
 
 class _KKTLayout:
@@ -290,8 +289,7 @@ class _KKTLayout:
         target = np.where(rows == _LOWER, qp.l, qp.u)
         target = np.where(active, target, 0.0)
         # right-hand side of the reduced system
-        Pdf = P_d @ d_fix + P_d.T @ d_fix - P_d.diagonal() * d_fix
-        rhs_top = -qp.c[:nd] - Pdf - A_d.T @ y_fix
+        rhs_top = -qp.c[:nd] - sym_matvec(P_d, d_fix) - A_d.T @ y_fix
         rhs_top = np.where(free, rhs_top, d_fix)
         rhs_bot = np.where(active, target - A_d @ d_fix, -y_fix)
         rhs = np.concatenate([rhs_top, rhs_bot])
@@ -312,10 +310,9 @@ class _KKTLayout:
             data0 = data.copy()
             data0[self.diag_bot] = np.where(active, 0.0, -1.0)
             K0 = sp.csc_matrix((data0, self.indices, self.indptr), shape=(self.dim, self.dim))
-            diag0 = K0.diagonal()
             scale = max(1.0, float(np.max(np.abs(rhs))))
             for _ in range(4):
-                r = rhs - (K0 @ x + K0.T @ x - diag0 * x)
+                r = rhs - sym_matvec(K0, x)
                 res = float(np.max(np.abs(r)))
                 if not np.isfinite(res) or res <= 1e-12 * scale:
                     break
@@ -327,8 +324,7 @@ class _KKTLayout:
         exact = res <= 1e-9 * scale
         d, y = x[:nd], x[nd:]
         y = np.where(active, y, y_fix)
-        Pd = P_d @ d + P_d.T @ d - P_d.diagonal() * d
-        yb = -(Pd + qp.c[:nd] + A_d.T @ y)
+        yb = -(sym_matvec(P_d, d) + qp.c[:nd] + A_d.T @ y)
         yb = np.where(free, 0.0, yb)
         return d, y, yb, rows, exact
 

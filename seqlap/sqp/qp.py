@@ -24,6 +24,12 @@ import numpy as np
 import scipy.sparse as sp
 
 
+def sym_matvec(P_upper: sp.spmatrix, z: np.ndarray) -> np.ndarray:
+    """(P + P' - diag P) z: the product with the symmetric matrix whose upper
+    triangle ``P_upper`` holds (the QPs' storage of P)."""
+    return P_upper @ z + P_upper.T @ z - P_upper.diagonal() * z
+
+
 def _upper(M: sp.spmatrix) -> sp.csc_matrix:
     return sp.triu(M, format="csc")
 

@@ -37,7 +37,7 @@ from seqlap.errors import SeqlapError
 from seqlap.sqp.active_set import ActiveSetQP
 from seqlap.sqp.backends import make_backend
 from seqlap.sqp.linearise import Linearizer
-from seqlap.sqp.qp import QPStructure
+from seqlap.sqp.qp import QPStructure, sym_matvec
 
 log = logging.getLogger(__name__)
 
@@ -339,7 +339,7 @@ class SQPSolver:
             t_m = time.perf_counter()
             d = res.z[: self.structure.n_d]
             dm = d.reshape(n, na)
-            quad = float(q @ d + 0.5 * d @ _sym_matvec(qp.P, res.z)[: self.structure.n_d])
+            quad = float(q @ d + 0.5 * d @ sym_matvec(qp.P, res.z)[: self.structure.n_d])
             viol0 = self._violation(lin.g)
             viol0_sum = float(viol0.sum())
             r_lin = qp.A[:, : self.structure.n_d] @ d
@@ -536,11 +536,6 @@ class SQPSolver:
         if self.options.callback is not None:
             self.options.callback(record)
         log.debug("sqp %s", record)
-
-
-def _sym_matvec(P_upper, z: np.ndarray) -> np.ndarray:
-    """(P + P' - diag P) z for an upper-triangular P."""
-    return P_upper @ z + P_upper.T @ z - P_upper.diagonal() * z
 
 
 def _next_term(J_next: np.ndarray, next_cols: np.ndarray, dm: np.ndarray) -> np.ndarray:
