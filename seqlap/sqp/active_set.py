@@ -40,8 +40,19 @@ from seqlap.sqp.qp import QP, sym_matvec
 
 # row states
 _INACTIVE, _LOWER, _UPPER, _EQUAL, _ELASTIC_LO, _ELASTIC_HI = range(6)
+_HELD = (_LOWER, _UPPER, _EQUAL)  # rows held at a bound
 # bound states of the step
 _FREE, _AT_LB, _AT_UB = range(3)
+
+
+def _held(rows: np.ndarray) -> np.ndarray:
+    """Mask of the rows held at a bound (the active rows of the linear system)."""
+    return np.isin(rows, _HELD)
+
+
+def _bound_tol(tol: float, b: np.ndarray) -> np.ndarray:
+    """Tolerance tol * max(1, |b|) for bounds b (infinite bounds count as 0)."""
+    return tol * np.maximum(1.0, np.abs(np.where(np.isfinite(b), b, 0.0)))
 
 
 class ActiveSetQP(QPBackend):
@@ -119,11 +130,8 @@ class ActiveSetQP(QPBackend):
             return self._result(qp, out, n_lin + res.iterations, t0)
         if res.status == "solved":
             self._rows, self._bounds = rows, bounds
-            return QPResult(
-                res.status, res.z, res.y, res.y_bounds, res.iterations + n_lin,
-                time.perf_counter() - t0,
-            )  # fmt: skip
-        self.forget()
+        else:
+            self.forget()
         return QPResult(
             res.status, res.z, res.y, res.y_bounds, res.iterations + n_lin,
             time.perf_counter() - t0,
@@ -282,7 +290,7 @@ class _KKTLayout:
         d_fix = np.where(bounds == _AT_LB, qp.lb[:nd], np.where(bounds == _AT_UB, qp.ub[:nd], 0.0))
         A_d, P_d = self._A_d(qp), self._P_d(qp)
         rows = self._settle_fixed_rows(qp, rows, free, A_d, d_fix)
-        active = (rows == _LOWER) | (rows == _UPPER) | (rows == _EQUAL)
+        active = _held(rows)
         y_fix = np.zeros(m)
         y_fix[rows == _ELASTIC_LO] = -qp.c[nd + self.slack_lo[rows == _ELASTIC_LO]]
         y_fix[rows == _ELASTIC_HI] = qp.c[nd + self.slack_hi[rows == _ELASTIC_HI]]
@@ -332,7 +340,7 @@ class _KKTLayout:
         """Rows guessed active whose variables are all fixed cannot be held at their
         bound (the system would be singular): inactive when the fixed values satisfy
         them, elastic (or inactive without a slack) when not."""
-        act = (rows == _LOWER) | (rows == _UPPER) | (rows == _EQUAL)
+        act = _held(rows)
         n_free = abs(A_d) @ free.astype(float)
         stuck = act & (n_free == 0)
         if not stuck.any():
@@ -353,8 +361,7 @@ class _KKTLayout:
         tol = 1e-7
         r = self._A_d(qp) @ d
         eq = np.isfinite(qp.l) & (qp.l == qp.u)
-        sl = tol * np.maximum(1.0, np.abs(np.where(np.isfinite(qp.l), qp.l, 0.0)))
-        su = tol * np.maximum(1.0, np.abs(np.where(np.isfinite(qp.u), qp.u, 0.0)))
+        sl, su = _bound_tol(tol, qp.l), _bound_tol(tol, qp.u)
         below = r < qp.l - sl
         above = r > qp.u + su
         at_lo = np.isfinite(qp.l) & ((y < -tol) | (np.abs(r - qp.l) <= sl))
@@ -367,8 +374,8 @@ class _KKTLayout:
         rows[below & (self.slack_lo >= 0)] = _ELASTIC_LO
         rows[above & (self.slack_hi >= 0)] = _ELASTIC_HI
         lb, ub = qp.lb[:nd], qp.ub[:nd]
-        bl = np.isfinite(lb) & ((yb < -tol) | (d - lb <= tol * np.maximum(1.0, np.abs(lb))))
-        bu = np.isfinite(ub) & ((yb > tol) | (ub - d <= tol * np.maximum(1.0, np.abs(ub))))
+        bl = np.isfinite(lb) & ((yb < -tol) | (d - lb <= _bound_tol(tol, lb)))
+        bu = np.isfinite(ub) & ((yb > tol) | (ub - d <= _bound_tol(tol, ub)))
         bounds = np.full(nd, _FREE)
         bounds[bl] = _AT_LB
         bounds[bu & ~bl] = _AT_UB
@@ -382,8 +389,7 @@ class _KKTLayout:
         nd = self.n_d
         r = self._A_d(qp) @ d
         l, u = qp.l, qp.u
-        sl = tol * np.maximum(1.0, np.abs(np.where(np.isfinite(l), l, 0.0)))
-        su = tol * np.maximum(1.0, np.abs(np.where(np.isfinite(u), u, 0.0)))
+        sl, su = _bound_tol(tol, l), _bound_tol(tol, u)
         nu_lo = np.where(self.slack_lo >= 0, qp.c[nd + np.maximum(self.slack_lo, 0)], np.inf)
         nu_hi = np.where(self.slack_hi >= 0, qp.c[nd + np.maximum(self.slack_hi, 0)], np.inf)
         tol_lo = tol_dual * np.maximum(1.0, np.where(np.isfinite(nu_lo), nu_lo, 1.0))
@@ -409,8 +415,7 @@ class _KKTLayout:
         s = (rows == _ELASTIC_LO) & (r > l + sl)
         new[s] = back[s]
         lb, ub = qp.lb[:nd], qp.ub[:nd]
-        slb = tol * np.maximum(1.0, np.abs(np.where(np.isfinite(lb), lb, 0.0)))
-        sub = tol * np.maximum(1.0, np.abs(np.where(np.isfinite(ub), ub, 0.0)))
+        slb, sub = _bound_tol(tol, lb), _bound_tol(tol, ub)
         nb = bounds.copy()
         f = bounds == _FREE
         nb[f & (d > ub + sub)] = _AT_UB
