@@ -48,18 +48,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"all_tracks: no tracks at {DATA / 'tracks'}", file=sys.stderr)
         return 2
     wanted = {t for t in args.tracks.split(",") if t}
-    tracks = []
+    tracks = []  # (length [m], track)
     for path in paths:
         if wanted and path.stem not in wanted:
             continue
         track = Track.from_csv(path, ds_m=args.ds)
-        if track.summary()["length_m"] <= args.max_length_m:
-            tracks.append(track)
-    tracks.sort(key=lambda t: t.summary()["length_m"])
+        length = track.summary()["length_m"]
+        if length <= args.max_length_m:
+            tracks.append((length, track))
+    tracks.sort(key=lambda lt: lt[0])
     vehicle = load_vehicle("devbot")
     rows = [HEAD]
     print(HEAD, flush=True)
-    for track in tracks:
+    for length, track in tracks:
         nlp = build_nlp(track, build_model(vehicle, "double_track"))
         params = nlp.fit_friction(track, FrictionMap.constant(1.0))[0]
         w0 = initial_guess(nlp, params)
@@ -72,7 +73,6 @@ def main(argv: list[str] | None = None) -> int:
         res = sqp.solve(params, w0)
         t_sqp = time.perf_counter() - t0
         lap_i, lap_s = nlp.lap_time(ref.w, params), nlp.lap_time(res.w, params)
-        length = track.summary()["length_m"]
         row = (
             f"| {track.name} | {length:.0f} | {nlp.n_intervals} | {ref.status} | {lap_i:.3f} "
             f"| {res.status} | {lap_s:.3f} | {lap_s - lap_i:+.4f} | "

@@ -403,8 +403,8 @@ class SQPSolver:
             accepted = ratio >= opt.eta and np.isfinite(phi_t)
             if not accepted and self._objective_step(lin.f, f_t, g_t, pred_f, kkt):
                 # nearly feasible, the objective falls as predicted: accept although
-                # the l1 merit rose (see SQPOptions.max_violation_f_step)
-                w_trial = self._step(w, dm, lin)
+                # the l1 merit rose (see SQPOptions.max_violation_f_step); w_trial is
+                # still the first trial point (a correction replaces it only when taken)
                 accepted, note = True, "f-step"
             record = self._record(it, lin.f, kkt, step_inf, radius, res, ratio, note)
             record["penalty"] = nu_pen
