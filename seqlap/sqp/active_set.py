@@ -33,6 +33,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import qdldl
 import scipy.sparse as sp
 
 from seqlap.sqp.backends import QPBackend, QPResult
@@ -82,8 +83,6 @@ class ActiveSetQP(QPBackend):
         tol_dual: float = 1e-7,
         delta: float = 1e-10,
     ):
-        import qdldl  # noqa: F401  (an import error surfaces at construction)
-
         self.inner = inner
         self.name = f"{inner.name}+active-set"
         self.max_rounds = int(max_rounds)
@@ -208,9 +207,6 @@ class _KKTLayout:
     """
 
     def __init__(self, qp: QP):
-        import qdldl
-
-        self._qdldl = qdldl
         nd, m = qp.n_d, qp.A.shape[0]
         self.n_d, self.m = nd, m
         self.shape_P, self.nnz_P, self.nnz_A = qp.P.shape, qp.P.nnz, qp.A.nnz
@@ -310,7 +306,7 @@ class _KKTLayout:
         K = sp.csc_matrix((data, self.indices, self.indptr), shape=(self.dim, self.dim))
         try:
             if self._solver is None:
-                self._solver = self._qdldl.Solver(K, upper=True)
+                self._solver = qdldl.Solver(K, upper=True)
             else:
                 self._solver.update(K, upper=True)
             x = self._solver.solve(rhs)

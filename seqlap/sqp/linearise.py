@@ -42,6 +42,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+import qdldl
 import scipy.sparse as sp
 
 from seqlap.collocation import DEGREE, CollocationNLP
@@ -350,8 +351,6 @@ class Linearizer:
         a sparse LDL' (``qdldl``, fill-reducing order, symbolic analysis once) with
         all pivots positive.  (SuperLU in the natural order took 0.43 s of a
         6-iteration Berlin replan.)"""
-        import qdldl
-
         vals = np.concatenate([Hd.ravel(), C.ravel(), C.ravel(), self._Q_vals])
         data = np.bincount(
             self._pd_pos, weights=vals[self._pd_upper], minlength=self._pd_indices.size
