@@ -299,6 +299,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--sqp-iter", type=int, default=100, help="SQP iteration limit")
     parser.add_argument("--only", default="cold,scenarios", help="cold and/or scenarios")
+    parser.add_argument(
+        "--out", default=None, help="file stem in benchmarks/results (default compare[_quick])"
+    )
     args = parser.parse_args(argv)
     if args.qp is None:
         args.qp = "clarabel,cvxpy" if args.quick else ",".join(SQP_BACKENDS)
@@ -332,6 +335,7 @@ def main(argv: list[str] | None = None) -> int:
         stem = "compare"
         what = f"Berlin, devbot, double track, ds {track.ds_m:.3f} m, median of {args.repeats} runs"
     _ratios(rows)
+    stem = args.out or stem
     note = (
         f"{what}; SQP back ends {', '.join(backends)}. Replans start from the cold IPOPT "
         "plan of the first friction; 'vs IPOPT cold' compares with IPOPT solving the "

@@ -34,9 +34,9 @@ from seqlap.vehicle import Vehicle, load_vehicle
 #: NLP solvers by name: the SQP of :mod:`seqlap.sqp` and the IPOPT reference.
 SOLVERS = ("sqp", "ipopt")
 #: QP back ends of the SQP by name.
-QP_BACKENDS = ("osqp", "clarabel", "cvxpy")
+QP_BACKENDS = ("osqp", "clarabel", "piqp", "cvxpy")
 DEFAULT_SOLVER = "ipopt"
-DEFAULT_QP = "clarabel"
+DEFAULT_QP = "piqp"
 
 
 def _as_friction(friction: FrictionMap | float | None) -> FrictionMap:

@@ -1,4 +1,4 @@
-"""The QP back ends (osqp, clarabel, cvxpy) agree on random sparse convex QPs.
+"""The QP back ends (osqp, clarabel, piqp, cvxpy) agree on random sparse convex QPs.
 
 The QPs are built from a chosen primal-dual solution (strictly complementary, so
 the solution is unique and every back end must find it), with equality rows,
@@ -20,6 +20,7 @@ from seqlap.sqp.qp import QP
 BACKENDS = {
     "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9},
     "clarabel": None,
+    "piqp": None,
     "cvxpy": None,
 }
 
@@ -193,7 +194,7 @@ def test_backend_finds_the_known_solution(problem, results, name):
 def test_backends_agree(problem, results):
     qp = problem[0]
     ref = results["clarabel"]
-    for name in ("osqp", "cvxpy"):
+    for name in ("osqp", "piqp", "cvxpy"):
         r = results[name]
         np.testing.assert_allclose(r.z, ref.z, atol=1e-5)
         assert objective(qp, r.z) == pytest.approx(objective(qp, ref.z), rel=1e-4)
@@ -259,6 +260,7 @@ def test_cvxpy_rebuilds_when_the_finite_bounds_change():
     [
         "osqp",
         "clarabel",
+        "piqp",
         "cvxpy",
     ],
 )
@@ -278,6 +280,12 @@ def test_infeasible_qp(name):
 def test_unknown_backend_name():
     with pytest.raises(InputError, match="unknown QP back end"):
         make_backend("gurobi-ish")
+
+
+def test_piqp_unknown_setting_is_named():
+    qp = random_qp(seed=6)[0]
+    with pytest.raises(InputError, match="unknown PIQP setting 'eps_typo'"):
+        make_backend("piqp", {"eps_typo": 1e-3}).solve(qp)
 
 
 def test_cvxpy_unknown_solver_name():

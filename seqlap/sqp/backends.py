@@ -1,4 +1,4 @@
-"""QP back ends behind one small interface: ``osqp``, ``clarabel``, ``cvxpy``.
+"""QP back ends behind one small interface: ``osqp``, ``clarabel``, ``piqp``, ``cvxpy``.
 
 Each back end solves :class:`seqlap.sqp.qp.QP` instances of one fixed pattern.  It is
 set up on the first call and afterwards only receives new values (OSQP's and
@@ -234,14 +234,85 @@ def _clarabel_status(text: str) -> str:
     return "failed"
 
 
+class PIQPBackend(QPBackend):
+    """PIQP's own API (proximal interior point, sparse LDL'): equality rows as ``A z = b``,
+    the other rows as ``h_l <= G z <= h_u``, split once; later QPs only update values.
+
+    Measured on the Berlin replan QPs (21,728 variables, 11,640 rows): 24-28
+    iterations and about 0.3 s per QP, against about 0.85 s for Clarabel's 24-26
+    iterations; PIQP's other KKT solvers (condensed, multistage) were slower, and the
+    multistage one does not fit the lap's cyclic coupling.
+    """
+
+    name = "piqp"
+    DEFAULTS: ClassVar[dict[str, Any]] = {
+        "eps_abs": 1e-9,
+        "eps_rel": 1e-10,
+        "max_iter": 250,
+        "verbose": False,
+    }
+
+    def __init__(self, settings: dict[str, Any] | None = None):
+        import piqp  # noqa: F401  (import error surfaces at construction)
+
+        self.settings = {**self.DEFAULTS, **(settings or {})}
+        self._solver = None
+        self._eq: np.ndarray | None = None
+
+    def _split(self, qp: QP):
+        eq = self._eq
+        Ar = qp.A.tocsr()
+        return Ar[eq].tocsc(), qp.u[eq], Ar[~eq].tocsc(), qp.l[~eq], qp.u[~eq]
+
+    def solve(self, qp: QP, z0=None, y0=None) -> QPResult:
+        import piqp
+
+        t0 = time.perf_counter()
+        eq = np.isfinite(qp.l) & (qp.l == qp.u)
+        if self._solver is None or not np.array_equal(eq, self._eq):
+            self._eq = eq
+            self._solver = piqp.SparseSolver()
+            for key, value in self.settings.items():
+                if not hasattr(self._solver.settings, key):
+                    raise InputError(f"unknown PIQP setting {key!r} in the QP settings")
+                setattr(self._solver.settings, key, value)
+            A_eq, b, G, h_l, h_u = self._split(qp)
+            self._solver.setup(qp.P, qp.c, A_eq, b, G, h_l, h_u, qp.lb, qp.ub)
+        else:
+            A_eq, b, G, h_l, h_u = self._split(qp)
+            self._solver.update(
+                P=qp.P, c=qp.c, A=A_eq, b=b, G=G, h_l=h_l, h_u=h_u, x_l=qp.lb, x_u=qp.ub
+            )
+        status = _piqp_status(str(self._solver.solve()))
+        res = self._solver.result
+        y = np.zeros(qp.A.shape[0])
+        y[eq] = res.y
+        y[~eq] = np.asarray(res.z_u) - np.asarray(res.z_l)
+        y_bounds = np.asarray(res.z_bu) - np.asarray(res.z_bl)
+        z = np.array(res.x, dtype=float)
+        return QPResult(status, z, y, y_bounds, int(res.info.iter), time.perf_counter() - t0)
+
+
+def _piqp_status(text: str) -> str:
+    text = text.lower()
+    if text.endswith("piqp_solved"):
+        return "solved"
+    if "infeasible" in text:
+        return "infeasible"
+    if "max_iter" in text:
+        return "max_iterations"
+    return "failed"
+
+
 BACKENDS: dict[str, type[QPBackend]] = {
     "osqp": OSQPBackend,
     "clarabel": ClarabelBackend,
+    "piqp": PIQPBackend,
 }
 
 
 def make_backend(name: str, settings: dict[str, Any] | None = None) -> QPBackend:
-    """A QP back end by name (``osqp``, ``clarabel``, ``cvxpy``).
+    """A QP back end by name (``osqp``, ``clarabel``, ``piqp``, ``cvxpy``).
 
     ``settings`` go to the back end; for ``cvxpy``, ``settings["solver"]`` picks the
     cvxpy solver.  Raises :class:`InputError` for an unknown name, and for ``cvxpy``
@@ -257,5 +328,5 @@ def make_backend(name: str, settings: dict[str, Any] | None = None) -> QPBackend
 
         return CvxpyBackend(settings)  # raises InputError if cvxpy or the solver is missing
     if name not in BACKENDS:
-        raise InputError(f"unknown QP back end {name!r}: choose osqp, clarabel or cvxpy")
+        raise InputError(f"unknown QP back end {name!r}: choose osqp, clarabel, piqp or cvxpy")
     return BACKENDS[name](settings)

@@ -55,7 +55,7 @@ class SQPOptions:
     """Settings of the SQP (scaled units unless stated).
 
     Attributes:
-        qp: QP back end (``osqp``, ``clarabel``, ``cvxpy``).
+        qp: QP back end (``osqp``, ``clarabel``, ``piqp``, ``cvxpy``).
         max_iter: outer iterations.
         tol_primal: largest violation of a row or bound, in the NLP's units.
         tol_dual: stationarity, scaled like IPOPT's dual infeasibility.
@@ -91,7 +91,7 @@ class SQPOptions:
         callback: called with each iteration's log record (a dict).
     """
 
-    qp: str = "clarabel"
+    qp: str = "piqp"
     max_iter: int = 150
     tol_primal: float = 1e-6
     tol_dual: float = 1e-6
