@@ -1,6 +1,6 @@
 """Cold solves of every shared track with default settings: SQP against IPOPT.
 
-    python benchmarks/all_tracks.py [--qp clarabel] [--ds 3] [--tracks A,B,...]
+    python benchmarks/all_tracks.py [--qp piqp] [--ds 3] [--tracks A,B,...]
                                     [--max-length-m L]
 
 For each track (shortest first): devbot, double track, mu = 1, the track's default
@@ -23,6 +23,7 @@ from seqlap.collocation import build_nlp
 from seqlap.friction import FrictionMap
 from seqlap.guess import initial_guess
 from seqlap.model import build_model
+from seqlap.planner import DEFAULT_QP
 from seqlap.sqp.solver import SQPOptions, SQPSolver
 from seqlap.track import Track
 from seqlap.vehicle import load_vehicle
@@ -38,7 +39,7 @@ HEAD = (
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--qp", default="clarabel")
+    parser.add_argument("--qp", default=DEFAULT_QP)
     parser.add_argument("--ds", type=float, default=3.0)
     parser.add_argument("--tracks", default="", help="comma-separated track names (stems)")
     parser.add_argument("--max-length-m", type=float, default=float("inf"))

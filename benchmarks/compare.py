@@ -53,7 +53,7 @@ from seqlap.window import make_window
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 RESULTS = ROOT / "benchmarks" / "results"
-SQP_BACKENDS = ("osqp", "clarabel", "cvxpy")
+SQP_BACKENDS = ("osqp", "clarabel", "piqp", "cvxpy")
 WINDOW_LENGTH_M = 500.0  # windowed replans: this stretch, starting this far before the update
 WINDOW_LEAD_M = 150.0
 
@@ -295,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
         "--qp",
         default=None,
         help=f"SQP back ends, comma separated (default {','.join(SQP_BACKENDS)}; with "
-        "--quick clarabel,cvxpy: OSQP fails on these QPs after minutes of iterations)",
+        "--quick piqp,clarabel,cvxpy: OSQP fails on these QPs after minutes of iterations)",
     )
     parser.add_argument("--sqp-iter", type=int, default=100, help="SQP iteration limit")
     parser.add_argument("--only", default="cold,scenarios", help="cold and/or scenarios")
@@ -304,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     if args.qp is None:
-        args.qp = "clarabel,cvxpy" if args.quick else ",".join(SQP_BACKENDS)
+        args.qp = "piqp,clarabel,cvxpy" if args.quick else ",".join(SQP_BACKENDS)
     backends = tuple(b for b in args.qp.split(",") if b)
     rows: list[Row] = []
     if args.quick:

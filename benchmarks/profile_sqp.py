@@ -6,7 +6,7 @@ update is profiled.  Prints the SQP's per-phase timings, the active-set statisti
 of the QP layer and the pyinstrument tree, and writes them to
 ``benchmarks/results/profile_berlin_sqp.txt``.
 
-    python benchmarks/profile_sqp.py [--scenario PATH] [--qp clarabel]
+    python benchmarks/profile_sqp.py [--scenario PATH] [--qp piqp]
 
 Needs ``pip install -e ".[dev]"`` (pyinstrument) and ``../shared/data``.
 """
@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 from seqlap.friction import load_scenario
-from seqlap.planner import Planner
+from seqlap.planner import DEFAULT_QP, Planner
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 OUT = Path(__file__).resolve().parent / "results" / "profile_berlin_sqp.txt"
@@ -27,7 +27,7 @@ OUT = Path(__file__).resolve().parent / "results" / "profile_berlin_sqp.txt"
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default=str(DATA / "scenarios" / "berlin_wet_apex.json"))
-    parser.add_argument("--qp", default="clarabel")
+    parser.add_argument("--qp", default=DEFAULT_QP)
     parser.add_argument("--ds", type=float, default=3.0)
     args = parser.parse_args(argv)
     try:

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from seqlap.friction import CirclePatch
-from seqlap.planner import Planner
+from seqlap.planner import DEFAULT_QP, Planner
 from seqlap.track import Track
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ds", type=float, default=3.0)
     parser.add_argument("--updates", type=int, default=50)
     parser.add_argument("--solver", default="ipopt", choices=["ipopt", "sqp"])
-    parser.add_argument("--qp", default="clarabel")
+    parser.add_argument("--qp", default=DEFAULT_QP)
     parser.add_argument("--check-every", type=int, default=10)
     parser.add_argument("--seed", type=int, default=2026)
     parser.add_argument("--tyre-friction", default="reference", choices=["reference", "wheel"])

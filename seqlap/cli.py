@@ -84,6 +84,11 @@ def _add_problem_arguments(p: argparse.ArgumentParser) -> None:
         choices=list(QP_BACKENDS),
         help=f"QP back end of the SQP (default {DEFAULT_QP})",
     )
+    p.add_argument(
+        "--no-fallback",
+        action="store_true",
+        help="with --solver sqp: report the SQP's own failure instead of solving again with IPOPT",
+    )
     p.add_argument("--summary", metavar="PATH|-", help="write the JSON summary here")
     p.add_argument(
         "--out",
@@ -278,6 +283,7 @@ def _make_planner(args: argparse.Namespace, track_path: str | None, friction: An
         solver_options=options,
         tyre_friction=args.tyre_friction,
         basis=FrictionBasis(erode_m=args.friction_erode),
+        fallback=not args.no_fallback,
     )
 
 

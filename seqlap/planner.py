@@ -14,6 +14,7 @@ between threads; a Planner itself should be owned by one planning thread.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Sequence
@@ -31,11 +32,15 @@ from seqlap.solution import Solution, make_solution
 from seqlap.track import Track
 from seqlap.vehicle import Vehicle, load_vehicle
 
+log = logging.getLogger(__name__)
+
+#: Statuses of a converged solve (a plan that later replans may warm-start from).
+CONVERGED = ("optimal", "acceptable")
 #: NLP solvers by name: the SQP of :mod:`seqlap.sqp` and the IPOPT reference.
 SOLVERS = ("sqp", "ipopt")
 #: QP back ends of the SQP by name.
 QP_BACKENDS = ("osqp", "clarabel", "piqp", "cvxpy")
-DEFAULT_SOLVER = "ipopt"
+DEFAULT_SOLVER = "sqp"
 DEFAULT_QP = "piqp"
 
 
@@ -62,7 +67,7 @@ class Planner:
         friction: a :class:`~seqlap.friction.FrictionMap` or a constant mu (default 1).
         model: vehicle-model variant (see :data:`seqlap.model.MODELS`).
         ds: grid step [m] when ``track`` is a path (default 3.0).
-        solver: ``ipopt`` (the reference, default) or ``sqp``.
+        solver: ``sqp`` (default) or ``ipopt`` (the reference).
         qp: QP back end of the SQP (``osqp``, ``clarabel``, ``cvxpy``).
         tyres: ``extended`` or ``simple``.
         basis: friction-fit basis (Gaussian by default, paper eq. 15).
@@ -70,6 +75,13 @@ class Planner:
         tyre_friction: ``reference`` (the paper: mu along the reference line in the
             tyre force) or ``wheel`` (the per-wheel fit at the car's offset); see
             :func:`seqlap.collocation.build_nlp`.
+        fallback: with ``solver="sqp"``, a full-lap solve or replan that the SQP
+            does not bring to ``optimal`` or ``acceptable`` is solved again by
+            IPOPT from the same start (warm when the start plan has IPOPT's bound
+            multipliers), built on first use.  The solution then says
+            ``solver="ipopt"``, its ``solve_time_s`` counts both solvers, and
+            ``stats["fallback_from"]`` holds the SQP's status, iterations and time.
+            Windowed replans have no fallback: their status is the SQP's.
     """
 
     def __init__(
@@ -86,6 +98,7 @@ class Planner:
         basis: FrictionBasis | None = None,
         solver_options: dict[str, Any] | None = None,
         tyre_friction: str = "reference",
+        fallback: bool = True,
     ):
         if solver not in SOLVERS:
             raise InputError(f"unknown solver {solver!r}: choose one of {', '.join(SOLVERS)}")
@@ -103,6 +116,8 @@ class Planner:
         else:
             self.track = Track.from_csv(track, ds_m=3.0 if ds is None else float(ds))
         self.solver_name = solver
+        self.fallback = bool(fallback) and solver == "sqp"
+        self._fallback_solver: Any = None
         self.qp_name = qp if solver == "sqp" else None
         self.basis = basis or FrictionBasis()
         self.model = build_model(self.vehicle, model, tyres)
@@ -129,7 +144,7 @@ class Planner:
         """The map is the new one whatever happened; the plan only if it converged
         (a failed replan must not become the next warm start)."""
         self.friction, self._params = friction, params
-        if sol.status in ("optimal", "acceptable") or self._last is None:
+        if sol.status in CONVERGED or self._last is None:
             self._last = sol
 
     def solve(self) -> Solution:
@@ -278,25 +293,71 @@ class Planner:
         return self._solution(params, w, res, lam_g, stats)
 
     def _run(self, params, w0, lam, *, fit_time_s: float, t_start: float) -> Solution:
+        solver, qp = self.solver_name, self.qp_name
         if self.solver_name == "sqp":
             res = self._solver.solve(params, w0, lam)
             lam_g = res.lam_g
             stats = {"kkt": res.kkt, "qp_iterations": res.qp_iterations, "timings": res.timings}
             stats["history"] = res.history
             stats["qp_layer"] = res.qp_layer
+            solve_time_s = res.solve_time_s
+            if self.fallback and res.status not in CONVERGED:
+                first = {
+                    "solver": "sqp",
+                    "qp": self.qp_name,
+                    "status": res.status,
+                    "iterations": res.iterations,
+                    "solve_time_s": res.solve_time_s,
+                }
+                log.warning(
+                    "SQP ended %s after %d iterations; falling back to IPOPT from the same start",
+                    res.status, res.iterations,
+                )  # fmt: skip
+                res, lam_g, stats = self._ipopt_run(self._ipopt(), params, w0, lam)
+                stats["fallback_from"] = first
+                solver, qp = "ipopt", None
+                solve_time_s += res.solve_time_s
         else:
-            lam_x = None
-            if lam is not None and self._last is not None:
-                lam_x = self._last.stats.get("lam_x")
-            res = self._solver.solve(params, w0, lam, lam_x)
-            lam_g = res.lam_g
-            stats = {"return_status": res.return_status, "lam_x": res.lam_x}
+            res, lam_g, stats = self._ipopt_run(self._solver, params, w0, lam)
+            solve_time_s = res.solve_time_s
         total = time.perf_counter() - t_start
         stats.update({"fit_time_s": fit_time_s, "total_time_s": total})
-        return self._solution(params, res.w, res, lam_g, stats)
+        return self._solution(
+            params, res.w, res, lam_g, stats, solver=solver, qp=qp, solve_time_s=solve_time_s
+        )
 
-    def _solution(self, params, w, res, lam_g, stats: dict[str, Any]) -> Solution:
-        """The immutable Solution of a solver result ``res`` at the lap's primal ``w``."""
+    def _ipopt_run(self, ipopt, params, w0, lam) -> tuple[Any, np.ndarray, dict[str, Any]]:
+        """IPOPT from ``w0``: warm (primal-dual) when the last plan has IPOPT's bound
+        multipliers, else from the primal point alone."""
+        lam_x = None
+        if lam is not None and self._last is not None:
+            lam_x = self._last.stats.get("lam_x")
+        res = ipopt.solve(params, w0, lam if lam_x is not None else None, lam_x)
+        return res, res.lam_g, {"return_status": res.return_status, "lam_x": res.lam_x}
+
+    def _ipopt(self) -> Any:
+        """The IPOPT fallback of an SQP planner on the full lap, built on first use."""
+        if self._fallback_solver is None:
+            from reference.ipopt import IpoptSolver
+
+            self._fallback_solver = IpoptSolver(self.nlp, None, compiled=True)
+        return self._fallback_solver
+
+    def _solution(
+        self,
+        params,
+        w,
+        res,
+        lam_g,
+        stats: dict[str, Any],
+        *,
+        solver: str | None = None,
+        qp: str | None = None,
+        solve_time_s: float | None = None,
+    ) -> Solution:
+        """The immutable Solution of a solver result ``res`` at the lap's primal ``w``
+        (``solver``, ``qp`` and ``solve_time_s`` default to this planner's and the
+        result's)."""
         return make_solution(
             self.nlp,
             params,
@@ -304,10 +365,10 @@ class Planner:
             track=self.track,
             friction=self._fit_result,
             status=res.status,
-            solver=self.solver_name,
-            qp=self.qp_name,
+            solver=solver or self.solver_name,
+            qp=qp if solver else self.qp_name,
             iterations=res.iterations,
-            solve_time_s=res.solve_time_s,
+            solve_time_s=res.solve_time_s if solve_time_s is None else solve_time_s,
             build_time_s=self.build_time_s,
             lam_g=lam_g,
             stats=stats,

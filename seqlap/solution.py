@@ -155,6 +155,7 @@ class Solution:
             "n_max_m": _json_float(np.max(self.n_m)),
             "ay_max_mps2": _json_float(np.max(np.abs(self.ay_mps2))),
             "kamm_usage_max": _json_float(np.max(usage)) if usage.size else None,
+            "fallback_from": self.stats.get("fallback_from"),
         }
 
 

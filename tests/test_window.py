@@ -89,3 +89,24 @@ def test_a_failed_replan_does_not_become_the_next_warm_start() -> None:
     assert second.status == "max_iterations"
     assert planner.last is first  # the failed replan is not the new plan
     assert planner.friction.constant_mu == 0.9  # but the map is the new one
+
+
+def test_sqp_failure_falls_back_to_ipopt_and_says_so() -> None:
+    track = Track.example(ds_m=20.0)
+    strict = Planner(track, "devbot", 1.0, solver="sqp", solver_options={"max_iter": 2})
+    assert strict.fallback
+    sol = strict.solve()
+    assert sol.status == "optimal" and sol.solver == "ipopt" and sol.qp is None
+    first = sol.stats["fallback_from"]
+    assert first["solver"] == "sqp" and first["status"] == "max_iterations"
+    assert first["iterations"] == 2
+    assert sol.solve_time_s > first["solve_time_s"]  # both solvers counted
+    assert sol.summary()["fallback_from"] == first
+    ref = Planner(track, "devbot", 1.0, solver="ipopt").solve()
+    assert abs(sol.lap_time_s - ref.lap_time_s) < 1e-6
+    bare = Planner(
+        track, "devbot", 1.0, solver="sqp", solver_options={"max_iter": 2}, fallback=False
+    )
+    own = bare.solve()
+    assert own.status == "max_iterations" and own.solver == "sqp"
+    assert "fallback_from" not in own.stats and own.summary()["fallback_from"] is None
