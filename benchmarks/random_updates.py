@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from seqlap.friction import CirclePatch
-from seqlap.planner import DEFAULT_QP, Planner
+from seqlap.planner import DEFAULT_QP, DEFAULT_SOLVER, Planner
 from seqlap.track import Track
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -45,11 +45,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--track", default=str(DATA / "tracks" / "berlin_2018.csv"))
     parser.add_argument("--ds", type=float, default=3.0)
     parser.add_argument("--updates", type=int, default=50)
-    parser.add_argument("--solver", default="ipopt", choices=["ipopt", "sqp"])
+    parser.add_argument("--solver", default=DEFAULT_SOLVER, choices=["ipopt", "sqp"])
     parser.add_argument("--qp", default=DEFAULT_QP)
     parser.add_argument("--check-every", type=int, default=10)
     parser.add_argument("--seed", type=int, default=2026)
     parser.add_argument("--tyre-friction", default="reference", choices=["reference", "wheel"])
+    parser.add_argument(
+        "--fallback",
+        action="store_true",
+        help="let a failed SQP replan fall back to IPOPT (counted separately); default off, "
+        "so the SQP's own failures show",
+    )
     args = parser.parse_args(argv)
     if not Path(args.track).is_file():
         print(f"random_updates: {args.track} not found", file=sys.stderr)
@@ -57,7 +63,13 @@ def main(argv: list[str] | None = None) -> int:
     track = Track.from_csv(args.track, ds_m=args.ds)
     rng = np.random.default_rng(args.seed)
     planner = Planner(
-        track, "devbot", 1.0, solver=args.solver, qp=args.qp, tyre_friction=args.tyre_friction
+        track,
+        "devbot",
+        1.0,
+        solver=args.solver,
+        qp=args.qp,
+        tyre_friction=args.tyre_friction,
+        fallback=args.fallback,
     )
     checker = Planner(track, "devbot", 1.0, solver="ipopt", tyre_friction=args.tyre_friction)
     # the first plan is a cold IPOPT solve, handed to the replanner
@@ -66,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"first plan: {first.status}, lap {first.lap_time_s:.3f} s, {first.solve_time_s:.1f} s")
     if first.status not in ("optimal", "acceptable"):
         return 1
-    times, failures, gaps = [], 0, []
+    times, failures, fallbacks, gaps = [], 0, 0, []
     for i in range(1, args.updates + 1):
         patch = random_patch(track, rng)
         sol = planner.replan([patch])
@@ -74,9 +86,10 @@ def main(argv: list[str] | None = None) -> int:
         times.append(t)
         ok = sol.status in ("optimal", "acceptable")
         failures += not ok
+        fallbacks += "fallback_from" in sol.stats
         line = (
             f"{i:3d} circle ({patch.x_m:7.1f}, {patch.y_m:7.1f}) r {patch.radius_m:4.1f} m "
-            f"mu {patch.mu:.2f}: {sol.status:14s} lap {sol.lap_time_s:8.3f} s "
+            f"mu {patch.mu:.2f}: {sol.solver:5s} {sol.status:14s} lap {sol.lap_time_s:8.3f} s "
             f"{sol.iterations:4d} it {t:6.2f} s"
         )
         if args.check_every > 0 and i % args.check_every == 0:
@@ -89,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"\n{args.updates} updates, solver {args.solver}"
         + (f"/{args.qp}" if args.solver == "sqp" else "")
-        + f": failures {failures}; replan time median {q[0]:.2f} s, p90 {q[1]:.2f} s, "
+        + f": failures {failures}, IPOPT fallbacks {fallbacks}; "
+        f"replan time median {q[0]:.2f} s, p90 {q[1]:.2f} s, "
         f"max {q[2]:.2f} s, mean {statistics.mean(times):.2f} s"
     )
     if gaps:
