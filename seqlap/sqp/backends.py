@@ -258,19 +258,27 @@ class PIQPBackend(QPBackend):
         self.settings = {**self.DEFAULTS, **(settings or {})}
         self._solver = None
         self._eq: np.ndarray | None = None
+        self._ineq: np.ndarray | None = None
 
     def _split(self, qp: QP):
-        eq = self._eq
+        eq, ineq = self._eq, self._ineq
         Ar = qp.A.tocsr()
-        return Ar[eq].tocsc(), qp.u[eq], Ar[~eq].tocsc(), qp.l[~eq], qp.u[~eq]
+        return Ar[eq].tocsc(), qp.u[eq], Ar[ineq].tocsc(), qp.l[ineq], qp.u[ineq]
 
     def solve(self, qp: QP, z0=None, y0=None) -> QPResult:
         import piqp
 
         t0 = time.perf_counter()
         eq = np.isfinite(qp.l) & (qp.l == qp.u)
-        if self._solver is None or not np.array_equal(eq, self._eq):
-            self._eq = eq
+        # rows without a finite bound (a window's released rows) are left out: PIQP
+        # would zero them itself, and print a warning on every solve
+        ineq = ~eq & (np.isfinite(qp.l) | np.isfinite(qp.u))
+        if (
+            self._solver is None
+            or not np.array_equal(eq, self._eq)
+            or not np.array_equal(ineq, self._ineq)
+        ):
+            self._eq, self._ineq = eq, ineq
             self._solver = piqp.SparseSolver()
             for key, value in self.settings.items():
                 if not hasattr(self._solver.settings, key):
@@ -287,7 +295,7 @@ class PIQPBackend(QPBackend):
         res = self._solver.result
         y = np.zeros(qp.A.shape[0])
         y[eq] = res.y
-        y[~eq] = np.asarray(res.z_u) - np.asarray(res.z_l)
+        y[ineq] = np.asarray(res.z_u) - np.asarray(res.z_l)
         y_bounds = np.asarray(res.z_bu) - np.asarray(res.z_bl)
         z = np.array(res.x, dtype=float)
         return QPResult(status, z, y, y_bounds, int(res.info.iter), time.perf_counter() - t0)
