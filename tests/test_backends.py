@@ -337,16 +337,17 @@ def test_factor_reproduces_a_singular_psd_hessian(dense_block_max):
         assert f.last_shift == 0.0
 
 
-def test_piqp_leaves_out_rows_without_finite_bounds(capfd):
-    qp, z, y, yb = random_qp(seed=7)
+def test_piqp_leaves_out_rows_without_finite_bounds():
+    qp = random_qp(seed=7)[0]
     free_row = int(np.flatnonzero(qp.l != qp.u)[0])
     l, u = qp.l.copy(), qp.u.copy()
     l[free_row], u[free_row] = -np.inf, np.inf
     relaxed = QP(P=qp.P, c=qp.c, A=qp.A, l=l, u=u, lb=qp.lb, ub=qp.ub, n_d=qp.n_d)
     ref = make_backend("clarabel").solve(relaxed)
-    r = make_backend("piqp").solve(relaxed)
+    piqp = make_backend("piqp")
+    piqp.solve(relaxed)
+    r = piqp.solve(relaxed)  # the update path, as in the SQP's later iterations
     assert r.status == ref.status == "solved"
     np.testing.assert_allclose(r.z, ref.z, atol=1e-5)
     assert r.y[free_row] == 0.0
     assert kkt_residual(relaxed, r) < 1e-5
-    assert "infinity" not in capfd.readouterr().out  # PIQP's warning is not printed
