@@ -297,7 +297,9 @@ def main(argv: list[str] | None = None) -> int:
         help=f"SQP back ends, comma separated (default {','.join(SQP_BACKENDS)}; with "
         "--quick piqp,clarabel,cvxpy: OSQP fails on these QPs after minutes of iterations)",
     )
-    parser.add_argument("--sqp-iter", type=int, default=100, help="SQP iteration limit")
+    parser.add_argument(
+        "--sqp-iter", type=int, default=SQPOptions().max_iter, help="SQP iteration limit"
+    )
     parser.add_argument("--only", default="cold,scenarios", help="cold and/or scenarios")
     parser.add_argument(
         "--out", default=None, help="file stem in benchmarks/results (default compare[_quick])"

@@ -129,7 +129,10 @@ class SQPResult:
         solve_time_s: wall time.
         kkt: final residuals (``primal``, ``dual``, ``compl``).
         history: one dict per iteration (the iteration log).
-        timings: seconds per phase, summed over iterations.
+        timings: seconds per phase, summed over iterations: ``derivatives``,
+            ``condense`` (with the convexification), ``qp`` (every QP, second-order
+            corrections included) and ``merit`` (trial points and the corrections'
+            assembly, without their QP solves).
         qp_layer: with ``active_set``, how this solve's QPs were solved: ``warm``
             (the remembered active set verified at once), ``rounds`` (after
             active-set rounds), ``inner`` (the back end was called), ``polished``
@@ -387,6 +390,7 @@ class SQPSolver:
                     res2 = self.backend.solve(qp2, z_j, y_j)
                     qp_iter_total += res2.iterations
                     timings["qp"] += res2.time_s
+                    t_m += res2.time_s  # counted as QP time, not as merit time
                     if res2.status not in ("solved", "inaccurate"):
                         break
                     d_j = res2.z[: self.structure.n_d].reshape(n, na)
