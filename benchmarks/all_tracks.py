@@ -1,7 +1,7 @@
 """Cold solves of every shared track with default settings: SQP against IPOPT.
 
     python benchmarks/all_tracks.py [--qp piqp] [--ds 3] [--tracks A,B,...]
-                                    [--max-length-m L]
+                                    [--max-length-m L] [--out FILE.md]
 
 For each track (shortest first): devbot, double track, mu = 1, the track's default
 preparation at ``--ds``; IPOPT and the SQP each solve from the same initial guess.
@@ -43,6 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ds", type=float, default=3.0)
     parser.add_argument("--tracks", default="", help="comma-separated track names (stems)")
     parser.add_argument("--max-length-m", type=float, default=float("inf"))
+    parser.add_argument("--out", default=str(OUT), help=f"Markdown table (default {OUT})")
     args = parser.parse_args(argv)
     paths = sorted((DATA / "tracks").glob("*.csv"))
     if not paths:
@@ -90,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
             + (f" --max-length-m {args.max_length_m:g}" if args.max_length_m < 1e9 else "")
             + "\n"
         )
-        OUT.write_text("\n".join(rows) + "\n" + note)
+        Path(args.out).write_text("\n".join(rows) + "\n" + note)
     return 0
 
 
