@@ -138,3 +138,13 @@ def test_replan_scenario(tmp_path: Path) -> None:
     assert second["lap_time_s"] > first["lap_time_s"]
     # the replan's time counts the refit as well as the solve
     assert second["solve_time_s"] >= second["optimiser_time_s"] + second["fit_time_s"] - 1e-9
+
+
+def test_plan_defaults_to_the_sqp_with_piqp(tmp_path) -> None:
+    path = tmp_path / "summary.json"
+    rc = main(["plan", "--ds", "10", "--no-fallback", "--quiet", "--summary", str(path)])
+    summary = json.loads(path.read_text())
+    assert rc == 0 and summary["status"] == "optimal"
+    assert summary["solver"] == "sqp" and summary["qp"] == "piqp"
+    assert summary["fallback_from"] is None
+    assert summary["max_violation"] <= 1e-6
