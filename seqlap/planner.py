@@ -68,7 +68,7 @@ class Planner:
         model: vehicle-model variant (see :data:`seqlap.model.MODELS`).
         ds: grid step [m] when ``track`` is a path (default 3.0).
         solver: ``sqp`` (default) or ``ipopt`` (the reference).
-        qp: QP back end of the SQP (``osqp``, ``clarabel``, ``cvxpy``).
+        qp: QP back end of the SQP (``piqp``, the default, ``clarabel``, ``osqp``, ``cvxpy``).
         tyres: ``extended`` or ``simple``.
         basis: friction-fit basis (Gaussian by default, paper eq. 15).
         solver_options: options for the solver (``SQPOptions`` fields or IPOPT options).

@@ -241,7 +241,9 @@ class PIQPBackend(QPBackend):
     Measured on the Berlin replan QPs (21,728 variables, 11,640 rows): 24-28
     iterations and about 0.3 s per QP, against about 0.85 s for Clarabel's 24-26
     iterations; PIQP's other KKT solvers (condensed, multistage) were slower, and the
-    multistage one does not fit the lap's cyclic coupling.
+    multistage one does not fit the lap's cyclic coupling.  Being an interior-point
+    method it takes no warm start: ``z0`` and ``y0`` are ignored (the active-set
+    layer in front of it does the warm starting).
     """
 
     name = "piqp"
