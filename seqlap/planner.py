@@ -290,7 +290,9 @@ class Planner:
                 "window": {"s_start_m": win.s_start_m, "length_m": win.length_m, "m": win.m},
             }
         )
-        return self._solution(params, w, res, lam_g, stats)
+        return self._solution(
+            params, w, res, lam_g, stats, self.solver_name, self.qp_name, res.solve_time_s
+        )
 
     def _run(self, params, w0, lam, *, fit_time_s: float, t_start: float) -> Solution:
         solver, qp = self.solver_name, self.qp_name
@@ -322,9 +324,7 @@ class Planner:
             solve_time_s = res.solve_time_s
         total = time.perf_counter() - t_start
         stats.update({"fit_time_s": fit_time_s, "total_time_s": total})
-        return self._solution(
-            params, res.w, res, lam_g, stats, solver=solver, qp=qp, solve_time_s=solve_time_s
-        )
+        return self._solution(params, res.w, res, lam_g, stats, solver, qp, solve_time_s)
 
     def _ipopt_run(self, ipopt, params, w0, lam) -> tuple[Any, np.ndarray, dict[str, Any]]:
         """IPOPT from ``w0``: warm (primal-dual) when the last plan has IPOPT's bound
@@ -350,14 +350,12 @@ class Planner:
         res,
         lam_g,
         stats: dict[str, Any],
-        *,
-        solver: str | None = None,
-        qp: str | None = None,
-        solve_time_s: float | None = None,
+        solver: str,
+        qp: str | None,
+        solve_time_s: float,
     ) -> Solution:
-        """The immutable Solution of a solver result ``res`` at the lap's primal ``w``
-        (``solver``, ``qp`` and ``solve_time_s`` default to this planner's and the
-        result's)."""
+        """The immutable Solution of a solver result ``res`` at the lap's primal ``w``,
+        made by ``solver`` (with QP back end ``qp``) in ``solve_time_s``."""
         return make_solution(
             self.nlp,
             params,
@@ -365,10 +363,10 @@ class Planner:
             track=self.track,
             friction=self._fit_result,
             status=res.status,
-            solver=solver or self.solver_name,
-            qp=qp if solver else self.qp_name,
+            solver=solver,
+            qp=qp,
             iterations=res.iterations,
-            solve_time_s=res.solve_time_s if solve_time_s is None else solve_time_s,
+            solve_time_s=solve_time_s,
             build_time_s=self.build_time_s,
             lam_g=lam_g,
             stats=stats,
