@@ -33,13 +33,14 @@ structure or sparsity.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
 from seqlap.errors import InputError
-from seqlap.friction import FrictionBasis, FrictionMap, WheelFriction, fit_wheel_friction
+from seqlap.friction import FrictionBasis, FrictionMap, WheelFriction, WheelFrictionFitter
 from seqlap.model import STATES, VehicleModel
 
 #: Degree of the collocation polynomial (Gauss-Legendre points).
@@ -212,14 +213,15 @@ class CollocationNLP:
         """
         if basis is None:
             basis = FrictionBasis(kind=self.friction.kind, n_gauss=self.friction.n_coeffs)
-        fit = fit_wheel_friction(
-            track,
-            self.model.vehicle,
-            friction_map,
-            basis,
-            n_lo_m=self.n_lo_m,
-            n_hi_m=self.n_hi_m,
-        )
+        # the fit's map-independent part is kept per (track, basis): replans refit often
+        fitters = self._nlp_cache.setdefault("fitters", [])
+        fitter = next((f for t, b, f in fitters if t is track and b == basis), None)
+        if fitter is None:
+            fitter = WheelFrictionFitter(
+                track, self.model.vehicle, basis, n_lo_m=self.n_lo_m, n_hi_m=self.n_hi_m
+            )
+            fitters[:] = [*fitters[-3:], (track, basis, fitter)]
+        fit = fitter.fit(friction_map)
         return self.parameters(fit), fit
 
     def parameters(self, friction) -> np.ndarray:
@@ -314,15 +316,41 @@ class CollocationNLP:
         return sym
 
     def functions(self) -> dict[str, ca.Function]:
-        """Numerical functions of the whole NLP: ``f(w, p)``, ``g(w, p)``, ``dt(w, p)``."""
+        """Numerical functions of the whole NLP: ``f(w, p)``, ``g(w, p)``, ``dt(w, p)``,
+        and ``all(w, p) -> (f, g, dt)`` (one pass over the stages for all three)."""
         if "fun" not in self._nlp_cache:
             s = self.symbolic()
+            x, p = s["x"], s["p"]
             self._nlp_cache["fun"] = {
-                "f": ca.Function("f", [s["x"], s["p"]], [s["f"]]),
-                "g": ca.Function("g", [s["x"], s["p"]], [s["g"]]),
-                "dt": ca.Function("dt", [s["x"], s["p"]], [s["dt"]]),
+                "f": ca.Function("f", [x, p], [s["f"]]),
+                "g": ca.Function("g", [x, p], [s["g"]]),
+                "dt": ca.Function("dt", [x, p], [s["dt"]]),
+                "all": ca.Function("all", [x, p], [s["f"], s["g"], s["dt"]]),
             }
         return self._nlp_cache["fun"]
+
+    def evaluate(self, w: np.ndarray, params: np.ndarray) -> dict[str, Any]:
+        """The NLP at a scaled variable vector ``w`` (n_w,) in one evaluation.
+
+        Returns:
+            ``f`` objective (lap time + regularisation) [s], ``g`` (n_g,) rows,
+            ``dt`` (N,) interval times [s], ``lap_time`` their sum [s], and
+            ``violation`` (largest row violation, largest bound violation) in the
+            rows' and variables' units.
+        """
+        w = np.asarray(w, dtype=float).ravel()
+        f, g, dt = self.functions()["all"](w, self.flat_parameters(params))
+        g = np.asarray(g).ravel()
+        dt = np.asarray(dt).ravel()
+        viol_g = np.maximum(np.maximum(self.lbg - g, g - self.ubg), 0.0)
+        viol_w = np.maximum(np.maximum(self.lbw - w, w - self.ubw), 0.0)
+        return {
+            "f": float(f),
+            "g": g,
+            "dt": dt,
+            "lap_time": float(np.sum(dt)),
+            "violation": (float(np.max(viol_g, initial=0.0)), float(np.max(viol_w, initial=0.0))),
+        }
 
     def derivative_functions(self, compiled: bool = False) -> dict[str, ca.Function]:
         """The NLP's functions with first and second derivatives assembled per stage.
@@ -448,10 +476,7 @@ class CollocationNLP:
 
     def violation(self, w: np.ndarray, params: np.ndarray) -> tuple[float, float]:
         """Largest violation of the constraint rows and of the variable bounds."""
-        g = np.asarray(self.functions()["g"](w, self.flat_parameters(params))).ravel()
-        viol_g = np.maximum(np.maximum(self.lbg - g, g - self.ubg), 0.0)
-        viol_w = np.maximum(np.maximum(self.lbw - w, w - self.ubw), 0.0)
-        return float(np.max(viol_g, initial=0.0)), float(np.max(viol_w, initial=0.0))
+        return self.evaluate(w, params)["violation"]
 
 
 def _dm_from_scipy(a: sp.spmatrix) -> ca.DM:

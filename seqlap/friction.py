@@ -60,6 +60,7 @@ __all__ = [
     "ScalePatch",
     "Scenario",
     "WheelFriction",
+    "WheelFrictionFitter",
     "fit_wheel_friction",
     "load_friction_files",
     "load_scenario",
@@ -1002,7 +1003,8 @@ def fit_wheel_friction(
     the widest range so that the step is <= ``basis.dn_m``), in one (N, M, 4) query.
     Each wheel and grid point is then fitted by least squares in one batched solve of
     the normal equations, with a tiny ridge so that ranges of (nearly) zero width stay
-    well posed (they get a constant fit).
+    well posed (they get a constant fit).  To fit many maps on one track, build a
+    :class:`WheelFrictionFitter` once and call its ``fit``.
 
     Args:
         track: a :class:`seqlap.track.Track` (uses ``x_m, y_m, heading_rad`` (N,),
@@ -1018,52 +1020,89 @@ def fit_wheel_friction(
     Raises:
         InputError: for an empty range (n_hi < n_lo), or wheel positions off the map.
     """
-    n_points = int(np.asarray(track.x_m).shape[0])
-    n_lo, n_hi = _fit_range(track, vehicle, n_lo_m, n_hi_m, n_points)
-    width = n_hi - n_lo
-    n_samples = max(math.ceil(float(width.max()) / basis.dn_m - 1e-9) + 1, basis.n_coeffs + 1)
-    n = n_lo[:, None] + width[:, None] * np.linspace(0.0, 1.0, n_samples)
-    samples = friction_map.mu(*_wheel_positions(track, vehicle, n))  # (N, M, 4)
-    if basis.erode_m > 0.0:
-        samples = _erode(samples, width / (n_samples - 1), basis.erode_m)
-    mu_ref = friction_map.mu(*_wheel_positions(track, vehicle, np.zeros((n_points, 1))))[:, 0]
+    fitter = WheelFrictionFitter(track, vehicle, basis, n_lo_m=n_lo_m, n_hi_m=n_hi_m)
+    return fitter.fit(friction_map)
 
-    mid = 0.5 * (n_lo + n_hi)
-    if basis.kind == "linear":
-        centres = np.zeros((n_points, 2))
-        sigma = np.ones(n_points)
-        # Solve in centred form c0' + c1' (n - mid): a zero-width range gives c1' = 0.
-        design = np.stack([np.ones_like(n), n - mid[:, None]], axis=-1)
-    else:
-        q = basis.n_gauss
-        spacing = width / max(q - 1, 1)
-        sigma = (
-            np.full(n_points, float(basis.sigma_m))
-            if basis.sigma_m is not None
-            else np.maximum(basis.sigma_scale * spacing, basis.dn_m)
+
+class WheelFrictionFitter:
+    """The map-independent part of :func:`fit_wheel_friction`, prepared once.
+
+    Holds the sample offsets, the wheel positions where the map is queried, the
+    basis functions and the normal equations of one track, vehicle, basis and CoG
+    range; :meth:`fit` then only queries a map and solves.  A replan refits every
+    friction update this way (on Berlin, ds = 3 m: about a fifth of the time of the
+    whole fit).  Arguments as for :func:`fit_wheel_friction`.
+    """
+
+    def __init__(
+        self,
+        track: Any,
+        vehicle: Any,
+        basis: FrictionBasis = FrictionBasis(),
+        *,
+        n_lo_m: Any = None,
+        n_hi_m: Any = None,
+    ):
+        n_points = int(np.asarray(track.x_m).shape[0])
+        n_lo, n_hi = _fit_range(track, vehicle, n_lo_m, n_hi_m, n_points)
+        width = n_hi - n_lo
+        n_samples = max(math.ceil(float(width.max()) / basis.dn_m - 1e-9) + 1, basis.n_coeffs + 1)
+        n = n_lo[:, None] + width[:, None] * np.linspace(0.0, 1.0, n_samples)
+        self.basis = basis
+        self.n_lo_m, self.n_hi_m = n_lo, n_hi
+        self._sample_xy = _wheel_positions(track, vehicle, n)  # (N, M, 4) each
+        self._ref_xy = _wheel_positions(track, vehicle, np.zeros((n_points, 1)))
+        self._sample_step_m = width / (n_samples - 1)
+
+        mid = 0.5 * (n_lo + n_hi)
+        if basis.kind == "linear":
+            centres = np.zeros((n_points, 2))
+            sigma = np.ones(n_points)
+            # Solve in centred form c0' + c1' (n - mid): a zero-width range gives c1' = 0.
+            design = np.stack([np.ones_like(n), n - mid[:, None]], axis=-1)
+        else:
+            q = basis.n_gauss
+            spacing = width / max(q - 1, 1)
+            sigma = (
+                np.full(n_points, float(basis.sigma_m))
+                if basis.sigma_m is not None
+                else np.maximum(basis.sigma_scale * spacing, basis.dn_m)
+            )
+            offsets = np.linspace(-0.5, 0.5, q) if q > 1 else np.zeros(1)
+            centres = mid[:, None] + width[:, None] * offsets
+            design = _features(basis, n, centres, sigma)
+        gram = np.matmul(design.transpose(0, 2, 1), design)  # (N, q, q)
+        n_coeffs = basis.n_coeffs
+        ridge = _RIDGE * np.trace(gram, axis1=1, axis2=2) / n_coeffs
+        gram += ridge[:, None, None] * np.eye(n_coeffs)
+        self._mid, self._centres, self._sigma = mid, centres, sigma
+        self._design, self._gram = design, gram
+
+    def fit(self, friction_map: FrictionMap) -> WheelFriction:
+        """Fit ``friction_map`` (patched or not) at every grid point and wheel.
+
+        Raises:
+            InputError: wheel positions off the map (see :meth:`FrictionMap.mu`).
+        """
+        basis, design = self.basis, self._design
+        samples = friction_map.mu(*self._sample_xy)  # (N, M, 4)
+        if basis.erode_m > 0.0:
+            samples = _erode(samples, self._sample_step_m, basis.erode_m)
+        mu_ref = friction_map.mu(*self._ref_xy)[:, 0]
+        rhs = np.matmul(design.transpose(0, 2, 1), samples)  # (N, q, 4)
+        coeffs = np.linalg.solve(self._gram, rhs)  # (N, q, 4)
+        residual = np.matmul(design, coeffs) - samples
+        if basis.kind == "linear":
+            coeffs[:, 0, :] -= coeffs[:, 1, :] * self._mid[:, None]
+
+        return WheelFriction(
+            basis=basis,
+            n_lo_m=_readonly(self.n_lo_m),
+            n_hi_m=_readonly(self.n_hi_m),
+            coeffs=_readonly(coeffs.transpose(0, 2, 1)),
+            centres_m=_readonly(self._centres),
+            sigma_m=_readonly(self._sigma),
+            mu_ref=_readonly(mu_ref),
+            rms_error=_readonly(np.sqrt(np.mean(residual**2, axis=(0, 1)))),
+            max_error=_readonly(np.max(np.abs(residual), axis=(0, 1))),
         )
-        offsets = np.linspace(-0.5, 0.5, q) if q > 1 else np.zeros(1)
-        centres = mid[:, None] + width[:, None] * offsets
-        design = _features(basis, n, centres, sigma)
-
-    gram = np.matmul(design.transpose(0, 2, 1), design)  # (N, q, q)
-    rhs = np.matmul(design.transpose(0, 2, 1), samples)  # (N, q, 4)
-    n_coeffs = basis.n_coeffs
-    ridge = _RIDGE * np.trace(gram, axis1=1, axis2=2) / n_coeffs
-    gram += ridge[:, None, None] * np.eye(n_coeffs)
-    coeffs = np.linalg.solve(gram, rhs)  # (N, q, 4)
-    residual = np.matmul(design, coeffs) - samples
-    if basis.kind == "linear":
-        coeffs[:, 0, :] -= coeffs[:, 1, :] * mid[:, None]
-
-    return WheelFriction(
-        basis=basis,
-        n_lo_m=_readonly(n_lo),
-        n_hi_m=_readonly(n_hi),
-        coeffs=_readonly(coeffs.transpose(0, 2, 1)),
-        centres_m=_readonly(centres),
-        sigma_m=_readonly(sigma),
-        mu_ref=_readonly(mu_ref),
-        rms_error=_readonly(np.sqrt(np.mean(residual**2, axis=(0, 1)))),
-        max_error=_readonly(np.max(np.abs(residual), axis=(0, 1))),
-    )

@@ -44,6 +44,18 @@ DEFAULT_SOLVER = "sqp"
 DEFAULT_QP = "piqp"
 
 
+def _sqp_stats(res: Any) -> dict[str, Any]:
+    """The Solution ``stats`` of an SQP result: KKT errors, QP iterations, per-phase
+    timings, the iteration log and the active-set layer's counts."""
+    return {
+        "kkt": res.kkt,
+        "qp_iterations": res.qp_iterations,
+        "timings": res.timings,
+        "history": res.history,
+        "qp_layer": res.qp_layer,
+    }
+
+
 def _as_friction(friction: FrictionMap | float | None) -> FrictionMap:
     if friction is None:
         return FrictionMap.constant(1.0)
@@ -265,7 +277,7 @@ class Planner:
         w0, lam0 = win.start(last.w, last.lam_g)
         if self.solver_name == "sqp":
             res = solver.solve(p_win, w0, lam0)
-            stats: dict[str, Any] = {"kkt": res.kkt, "qp_iterations": res.qp_iterations}
+            stats: dict[str, Any] = _sqp_stats(res)
         else:
             nb = self.nlp.n_blk
             lam_x_last = last.stats.get("lam_x")
@@ -299,9 +311,7 @@ class Planner:
         if self.solver_name == "sqp":
             res = self._solver.solve(params, w0, lam)
             lam_g = res.lam_g
-            stats = {"kkt": res.kkt, "qp_iterations": res.qp_iterations, "timings": res.timings}
-            stats["history"] = res.history
-            stats["qp_layer"] = res.qp_layer
+            stats = _sqp_stats(res)
             solve_time_s = res.solve_time_s
             if self.fallback and res.status not in CONVERGED:
                 first = {

@@ -245,12 +245,9 @@ def make_solution(
     _check_inputs(nlp, params, w, track)
     model = nlp.model
     n = nlp.n_intervals
-    flat_p = nlp.flat_parameters(params)
-    fun = nlp.functions()
-    dt = np.asarray(fun["dt"](w, flat_p)).ravel()
-    objective = float(fun["f"](w, flat_p))
-    lap_time = nlp.lap_time(w, params)
-    max_violation = max(nlp.violation(w, params))
+    at_w = nlp.evaluate(w, params)
+    dt, objective, lap_time = at_w["dt"], at_w["f"], at_w["lap_time"]
+    max_violation = max(at_w["violation"])
 
     parts = nlp.unpack(w)
     x, u = parts["x"], parts["u"]
