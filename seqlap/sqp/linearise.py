@@ -197,6 +197,13 @@ class Linearizer:
         ).astype(np.int32)
         self._pd_shape = (nd, nd)
         self._pd_ldl = None
+        self._aug_first = 0  # index into AUGMENT_STEPS where ``augmented`` starts
+
+    def restart(self) -> None:
+        """Start the augmentation schedule from its first step again (call at the
+        start of every solve; within one, each linearisation starts at the step that
+        succeeded the time before)."""
+        self._aug_first = 0
 
     def evaluate(self, w: np.ndarray, P: np.ndarray, lam_other: np.ndarray) -> Linearisation:
         """Linearise at scaled ``w`` with stage parameters ``P`` (N, n_p) and the
@@ -313,21 +320,29 @@ class Linearizer:
         Jk = J_o * act[:, :, None]
         Jn = np.zeros_like(J_o)
         Jn[:, :, self.next_cols_in_a] = self.J_next_o[None, :, :] * act[:, :, None]
-        S = np.einsum("koa,kob->kab", Jk, Jk) + np.roll(
-            np.einsum("koa,kob->kab", Jn, Jn), 1, axis=0
-        )
+        # batched J'J products as matmul (einsum took 5x longer: 2.5 against 0.45 ms)
+        JkT, JnT = Jk.transpose(0, 2, 1), Jn.transpose(0, 2, 1)
+        S = JkT @ Jk + np.roll(JnT @ Jn, 1, axis=0)
         at_b = (np.abs(y - lb) <= ACTIVE_BOUND) | (np.abs(ub - y) <= ACTIVE_BOUND)
         idx = np.nonzero(at_b)
         S[idx[0], idx[1], idx[1]] += 1.0
-        Cs = np.einsum("koa,kob->kab", Jk, Jn)
+        Cs = JkT @ Jn
         s_q = np.einsum("koa,ko->ka", Jk, r) + np.roll(np.einsum("koa,ko->ka", Jn, r), 1, axis=0)
         eye = np.eye(self.na)
-        for factor, shift in AUGMENT_STEPS:
+        # Start at the step that succeeded last (measured on the Berlin wet-apex replan:
+        # every linearisation but one needed the third step, so the first two cost two
+        # failed factorisations each).  The steps from there on still dominate the ones
+        # skipped (with min_eig <= 1e-4: each adds a PSD term to a skipped one), so the QP
+        # Hessian is never clipped where the whole schedule would have found a step.
+        for i in range(self._aug_first, len(AUGMENT_STEPS)):
+            factor, shift = AUGMENT_STEPS[i]
             rho = self.rho * factor
             C = rho * Cs
             Hd = H + rho * S + (self.min_eig if shift is None else shift) * eye
             if self._positive_definite(Hd, C):
+                self._aug_first = i
                 return Hd, C, q + rho * s_q, rho, 0, (act, Jk, Jn, bound)
+        self._aug_first = 0
         Hc, _ = _clip_eigenvalues(H, self.min_eig)
         return Hc, None, q, 0.0, -1, None
 

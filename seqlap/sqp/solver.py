@@ -283,6 +283,7 @@ class SQPSolver:
         nlp, lin_ = self.nlp, self.lin
         n, na, ngs = nlp.n_intervals, lin_.na, nlp.n_g_stage
         t_start = time.perf_counter()
+        lin_.restart()
         layer0 = dict(getattr(self.backend, "stats", {}))
         P = np.asarray(params, dtype=float)
         w = np.clip(np.asarray(w0, dtype=float).copy(), nlp.lbw, nlp.ubw)
