@@ -140,3 +140,19 @@ def test_tyre_friction_modes_agree_on_a_uniform_map_and_differ_on_a_spot(coarse)
     assert np.max(np.abs(rows(nlps["wheel"], spot) - rows(ref, spot))) > 1e-6
     with pytest.raises(InputError, match="tyre friction"):
         build_nlp(track, model, tyre_friction="sideways")
+
+
+def test_one_evaluation_gives_objective_rows_times_and_violation(coarse) -> None:
+    _, nlp, params = coarse
+    w = initial_guess(nlp, params)
+    w[3] = nlp.ubw[3] + 0.25  # a bound violated by 0.25
+    fun, p = nlp.functions(), nlp.flat_parameters(params)
+    at_w = nlp.evaluate(w, params)
+    g = np.asarray(fun["g"](w, p)).ravel()
+    np.testing.assert_array_equal(at_w["g"], g)
+    np.testing.assert_array_equal(at_w["dt"], np.asarray(fun["dt"](w, p)).ravel())
+    assert at_w["f"] == float(fun["f"](w, p))
+    assert at_w["lap_time"] == pytest.approx(nlp.lap_time(w, params), rel=1e-14)
+    row_viol = float(np.max(np.maximum(np.maximum(nlp.lbg - g, g - nlp.ubg), 0.0)))
+    assert at_w["violation"] == pytest.approx((row_viol, 0.25))
+    assert nlp.violation(w, params) == at_w["violation"]

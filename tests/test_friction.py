@@ -19,6 +19,7 @@ from seqlap.friction import (
     FrictionMap,
     PolygonPatch,
     ScalePatch,
+    WheelFrictionFitter,
     fit_wheel_friction,
     load_friction_files,
     load_scenario,
@@ -691,3 +692,23 @@ def test_eroded_fit_keeps_grip_off_the_edge_of_a_patch() -> None:
     assert low_eroded.sum() > low_plain.sum()  # and the low region is wider
     with pytest.raises(InputError, match="erode_m"):
         FrictionBasis(erode_m=-1.0)
+
+
+def test_a_fitter_refits_new_maps_as_a_fresh_fit_does():
+    """The fitter keeps the map-independent part: refits of other maps (a patched one
+    among them) equal fresh fits, and the first map's fit is not changed by them."""
+    track = straight_track(n_points=5, half_width=6.0)
+    base = FunctionMap(lambda x, y: 1.0 - 0.3 * np.exp(-0.5 * ((y - 1.0) / 1.2) ** 2))
+    other = FunctionMap(lambda x, y: 0.8 + 0.02 * y)
+    patched = FrictionMap.constant(1.0).patched((CirclePatch(3.0, 0.0, 2.0, 0.4),))
+    for basis in (FrictionBasis(), FrictionBasis("linear", erode_m=0.3)):
+        fitter = WheelFrictionFitter(track, VEHICLE, basis)
+        first = fitter.fit(base)
+        first_coeffs = first.coeffs.copy()
+        for fmap in (other, patched, base):
+            again, fresh = fitter.fit(fmap), fit_wheel_friction(track, VEHICLE, fmap, basis)
+            np.testing.assert_array_equal(again.coeffs, fresh.coeffs)
+            np.testing.assert_array_equal(again.mu_ref, fresh.mu_ref)
+            np.testing.assert_array_equal(again.max_error, fresh.max_error)
+        np.testing.assert_array_equal(first.coeffs, first_coeffs)
+        assert not np.array_equal(fitter.fit(other).coeffs, first.coeffs)
