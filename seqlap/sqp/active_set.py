@@ -356,7 +356,7 @@ class _KKTLayout:
         nd = self.n_d
         tol = 1e-7
         r = self._A_d(qp) @ d
-        eq = np.isfinite(qp.l) & (qp.l == qp.u)
+        eq = qp.equality_rows
         sl, su = _bound_tol(tol, qp.l), _bound_tol(tol, qp.u)
         below = r < qp.l - sl
         above = r > qp.u + su
@@ -403,7 +403,7 @@ class _KKTLayout:
         s = rows == _EQUAL
         new[s & (y > nu_hi + tol_hi)] = _ELASTIC_HI
         new[s & (y < -nu_lo - tol_lo)] = _ELASTIC_LO
-        eq = np.isfinite(l) & (l == u)
+        eq = qp.equality_rows
         back = np.where(eq, _EQUAL, _UPPER)
         s = (rows == _ELASTIC_HI) & (r < u - su)
         new[s] = back[s]

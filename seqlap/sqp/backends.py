@@ -150,7 +150,7 @@ class ClarabelBackend(QPBackend):
         """Stack [A_eq; A_up; -A_lo; I_ub; -I_lb] once; remember the index maps."""
         m = qp.A.shape[0]
         n = qp.P.shape[0]
-        eq = np.isfinite(qp.l) & np.isfinite(qp.u) & (qp.l == qp.u)
+        eq = qp.equality_rows
         up = ~eq & np.isfinite(qp.u)
         lo = ~eq & np.isfinite(qp.l)
         ub = np.isfinite(qp.ub)
@@ -205,7 +205,7 @@ class ClarabelBackend(QPBackend):
 
     def _pattern_changed(self, qp: QP) -> bool:
         eq, up, lo, ub, lb, _, _ = self._layout
-        e2 = np.isfinite(qp.l) & np.isfinite(qp.u) & (qp.l == qp.u)
+        e2 = qp.equality_rows
         return not (
             np.array_equal(eq, e2)
             and np.array_equal(up, ~e2 & np.isfinite(qp.u))
@@ -271,7 +271,7 @@ class PIQPBackend(QPBackend):
         import piqp
 
         t0 = time.perf_counter()
-        eq = np.isfinite(qp.l) & (qp.l == qp.u)
+        eq = qp.equality_rows
         # rows without a finite bound (a window's released rows) are left out: PIQP
         # would zero them itself, and print a warning on every solve
         ineq = ~eq & (np.isfinite(qp.l) | np.isfinite(qp.u))

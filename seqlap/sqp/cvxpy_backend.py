@@ -248,7 +248,7 @@ class CvxpyBackend(QPBackend):
     # ---- building -------------------------------------------------------------------
     @staticmethod
     def _masks(qp: QP):
-        eq = np.isfinite(qp.l) & np.isfinite(qp.u) & (qp.l == qp.u)
+        eq = qp.equality_rows
         up = ~eq & np.isfinite(qp.u)
         lo = ~eq & np.isfinite(qp.l)
         return eq, up, lo, np.isfinite(qp.ub), np.isfinite(qp.lb)

@@ -51,6 +51,11 @@ class QP:
     ub: np.ndarray
     n_d: int
 
+    @property
+    def equality_rows(self) -> np.ndarray:
+        """(m,) mask of the rows with equal, finite bounds l = u."""
+        return np.isfinite(self.l) & (self.l == self.u)
+
 
 class QPStructure:
     """Fixed QP pattern for one NLP's condensed linearisation.
