@@ -16,6 +16,15 @@ back to back in one process; a replan's time runs from the update's arrival to
 the solution (patching the map, refitting the per-wheel friction, solving).  The
 ratio column is the row's time over warm IPOPT's on the same case.
 
+The SQP's active-set layer keeps the last QP's active set from one solve to the
+next (a replan's first QP starts from the previous plan's).  So that a repeat does
+not start from the answer of the run before, every timed run is preceded, untimed,
+by what a real stream of solves would have done last: a cold solve forgets the
+active set, and a replan (full lap or window) first solves the plan's own problem
+from the plan, which leaves the plan's active set in the layer.  The window's
+solver is built before the runs (a :class:`seqlap.Planner` builds it on a window's
+first use, which costs a few tenths of a second more once).
+
 ``--quick`` runs the built-in example circuit at ds = 10 m with one repeat, in
 about two minutes: a smoke test of the whole pipeline, not the benchmark.
 """
@@ -98,9 +107,13 @@ class Problem:
         return self.nlp.fit_friction(self.track, friction, self.basis)[0]
 
 
-def _median_run(fn, repeats: int) -> tuple[Any, float]:
+def _median_run(fn, repeats: int, setup=None) -> tuple[Any, float]:
+    """(result of the last run, median wall time of ``fn``); ``setup`` runs untimed
+    before each run (it puts the SQP's active-set layer where a real solve finds it)."""
     times, out = [], None
     for _ in range(repeats):
+        if setup is not None:
+            setup()
         t0 = time.perf_counter()
         out = fn()
         times.append(time.perf_counter() - t0)
@@ -120,7 +133,10 @@ def cold_rows(case: str, prob: Problem, friction: FrictionMap, repeats: int) -> 
         )
     )
     for name, solver in prob.sqp.items():
-        r, t = _median_run(lambda s=solver: s.solve(params, w0), repeats)
+        # a cold solve starts without an active set (not from the last run's answer)
+        r, t = _median_run(
+            lambda s=solver: s.solve(params, w0), repeats, setup=solver.forget_active_set
+        )
         lap = prob.nlp.lap_time(r.w, params)
         row = Row(case, f"sqp-{name}", r.status, lap, r.iterations, t, lap - ref)
         rows.append(_quality(row, prob.nlp, r.w, params, res.w))
@@ -159,9 +175,17 @@ def replan_rows(
         solvers = {
             "ipopt": lambda p, w0, lam0: ipopt_win.solve(p, w0, lam0, lam_x[win.blocks].ravel())
         }
+        setups = {"ipopt": None}
         for name in prob.sqp:
             sqp_win = SQPSolver(win.nlp, SQPOptions(qp=name, max_iter=prob.sqp_iter))
             solvers[f"sqp-{name}"] = lambda p, w0, lam0, s=sqp_win: s.solve(p, w0, lam0)
+
+            def window_before(s=sqp_win):
+                # the window solved on the plan's own friction first: its active-set
+                # layer then holds the plan's active set, as in a stream of replans
+                s.solve(win.params(p0), *win.start(first.w, first.lam_g))
+
+            setups[f"sqp-{name}"] = window_before
         for label, solve in solvers.items():
 
             def window_run(solve=solve):
@@ -170,7 +194,7 @@ def replan_rows(
                 r = solve(params, w0, lam0)
                 return r, win.stitch(first.w, first.lam_g, r.w, r.lam_g)[0]
 
-            (r, w_st), t = _median_run(window_run, repeats)
+            (r, w_st), t = _median_run(window_run, repeats, setup=setups[label])
             lap = prob.nlp.lap_time(w_st, p1)
             viol = max(prob.nlp.violation(w_st, p1))
             status = r.status if viol <= 1e-6 else f"{r.status} (lap viol {viol:.1e})"
@@ -183,7 +207,12 @@ def replan_rows(
             params = prob.params(before.patched(update))
             return s.solve(params, first.w, first.lam_g)
 
-        r, t = _median_run(warm_sqp, repeats)
+        def sqp_before(s=solver):
+            # the plan's own problem solved first (untimed): the active-set layer then
+            # holds the plan's active set, not the answer of the run before
+            s.solve(p0, first.w, first.lam_g)
+
+        r, t = _median_run(warm_sqp, repeats, setup=sqp_before)
         lap = prob.nlp.lap_time(r.w, p1)
         row = Row(case, f"sqp-{name}", r.status, lap, r.iterations, t, lap - ref)
         rows.append(_quality(row, prob.nlp, r.w, p1, cold.w))

@@ -199,6 +199,16 @@ class SQPSolver:
         self._last_rho = 0.0
         self.build_time_s = time.perf_counter() - t0
 
+    def forget_active_set(self) -> None:
+        """Drop the active set the QP layer keeps from the last QP of the last solve.
+
+        Consecutive solves share it on purpose (a replan's first QP starts from the
+        previous plan's active set); a benchmark that repeats one solve calls this, or
+        solves the previous problem again, so that a repeat does not start from the
+        answer of the run before."""
+        if isinstance(self.backend, ActiveSetQP):
+            self.backend.forget()
+
     # ---- helpers ---------------------------------------------------------------------
     def _values_at(self, w: np.ndarray, P: np.ndarray) -> tuple[float, np.ndarray]:
         """Objective and rows (N, n_gs) at w."""
