@@ -104,7 +104,13 @@ class ActiveSetQP(QPBackend):
             self.forget()
         lay = self._layout
         if z0 is not None and y0 is not None and self._rows is None:
-            self._rows, self._bounds = lay.classify(qp, z0[: qp.n_d], y0, _bound_duals(qp, z0, y0))
+            rows, self._bounds = lay.classify(qp, z0[: qp.n_d], y0, _bound_duals(qp, z0, y0))
+            # a start point is not a solution: a row it violates is guessed held at the
+            # violated bound (the step restores it), not elastic
+            eq = qp.equality_rows
+            rows[rows == _ELASTIC_LO] = np.where(eq, _EQUAL, _LOWER)[rows == _ELASTIC_LO]
+            rows[rows == _ELASTIC_HI] = np.where(eq, _EQUAL, _UPPER)[rows == _ELASTIC_HI]
+            self._rows = rows
         n_lin = 0
         if self._rows is not None:
             out = self._rounds(qp, self._rows, self._bounds)
