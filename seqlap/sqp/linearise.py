@@ -201,7 +201,7 @@ class Linearizer:
 
     def restart(self) -> None:
         """Start the augmentation schedule from its first step again (call at the
-        start of every solve; within one, each linearisation starts at the step that
+        start of every solve; within one, each linearisation starts at the rho that
         succeeded the time before)."""
         self._aug_first = 0
 
@@ -329,18 +329,22 @@ class Linearizer:
         Cs = JkT @ Jn
         s_q = np.einsum("koa,ko->ka", Jk, r) + np.roll(np.einsum("koa,ko->ka", Jn, r), 1, axis=0)
         eye = np.eye(self.na)
-        # Start at the step that succeeded last (measured on the Berlin wet-apex replan:
-        # every linearisation but one needed the third step, so the first two cost two
-        # failed factorisations each).  The steps from there on still dominate the ones
-        # skipped (with min_eig <= 1e-4: each adds a PSD term to a skipped one), so the QP
-        # Hessian is never clipped where the whole schedule would have found a step.
+        # Start at the rho that succeeded last, without its shift (measured on the
+        # Berlin wet-apex replan: every linearisation but one needed the third step, so
+        # the first two cost two failed factorisations each).  The steps from there on
+        # dominate the ones skipped (with min_eig <= 1e-4 each adds a PSD term to a
+        # skipped one), so the QP Hessian is never clipped where the whole schedule
+        # would have found a step.  The shift does not stick: a shift kept for the rest
+        # of a solve acts as a proximal term and slows the convergence.
         for i in range(self._aug_first, len(AUGMENT_STEPS)):
             factor, shift = AUGMENT_STEPS[i]
             rho = self.rho * factor
             C = rho * Cs
             Hd = H + rho * S + (self.min_eig if shift is None else shift) * eye
             if self._positive_definite(Hd, C):
-                self._aug_first = i
+                self._aug_first = next(
+                    j for j, (f_j, _) in enumerate(AUGMENT_STEPS) if f_j == factor
+                )
                 return Hd, C, q + rho * s_q, rho, 0, (act, Jk, Jn, bound)
         self._aug_first = 0
         Hc, _ = _clip_eigenvalues(H, self.min_eig)
