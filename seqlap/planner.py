@@ -125,8 +125,13 @@ class Planner:
                     "pass the track's path, or prepare the Track with that ds"
                 )
             self.track = track
-        else:
+        elif isinstance(track, (str, Path)):
             self.track = Track.from_csv(track, ds_m=3.0 if ds is None else float(ds))
+        else:
+            raise InputError(
+                f"track must be a Track or the path of a track CSV, got {type(track).__name__}"
+                " (the built-in circuit is Track.example())"
+            )
         self.solver_name = solver
         self.fallback = bool(fallback) and solver == "sqp"
         self._fallback_solver: Any = None

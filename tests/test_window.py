@@ -65,6 +65,11 @@ def test_adopt_takes_a_matching_plan_only(planned) -> None:
         coarse.adopt("plan")  # type: ignore[arg-type]
 
 
+def test_a_planner_needs_a_track_or_its_path() -> None:
+    with pytest.raises(InputError, match=r"Track\.example"):
+        Planner(None, "devbot", 1.0)  # type: ignore[arg-type]
+
+
 def test_sqp_window_matches_the_ipopt_window(planned) -> None:
     planner, first, patch, s_patch = planned
     window = (s_patch - 150.0, 350.0)
