@@ -104,3 +104,33 @@ def test_objective_step_rule(setup) -> None:
     assert not sqp._objective_step(f0, f0 - 1e-3, g_bad, 1e-2, kkt)
     off = _sqp(nlp, max_iter=0, max_violation_f_step=0.0)
     assert not off._objective_step(f0, f0 - 1e-3, g, 1e-2, kkt)
+
+
+def test_per_row_penalty_weights_reach_the_same_replan(setup) -> None:
+    """With one l1 weight per kind of row the replan converges to the same lap."""
+    nlp, _, _, ref0, params1, _ = setup
+    common = _sqp(nlp, max_iter=40).solve(params1, ref0.w, ref0.lam_g)
+    per_row = _sqp(nlp, max_iter=40, penalty_per_row=True).solve(params1, ref0.w, ref0.lam_g)
+    assert common.status == per_row.status == "optimal"
+    assert nlp.lap_time(per_row.w, params1) == pytest.approx(
+        nlp.lap_time(common.w, params1), abs=1e-4
+    )
+    assert max(nlp.violation(per_row.w, params1)) < 1e-6
+
+
+def test_penalty_weights_follow_each_kind_of_row(setup) -> None:
+    nlp = setup[0]
+    for per_row in (True, False):
+        solver = _sqp(nlp, penalty_per_row=per_row)
+        lin = solver.lin
+        kind = lin.oth_r[0]
+        lam_o = np.zeros((nlp.n_intervals, lin.n_o))
+        lam_o[3, 0] = -4.0  # one row of the first kind of other row, on one interval
+        nu0 = np.full(nlp.n_g_stage, 10.0)
+        nu0[kind] = 5.0
+        nu = solver._penalty(nu0, lam_o, np.zeros((1, lin.nl)))
+        assert nu[kind] == 9.0  # grown to 2 |lam| + 1
+        others = np.delete(nu, kind)
+        # per row, the others come down towards their own need (2*0 + 1 < 10/4:
+        # halved); with one weight they all keep what the largest multiplier needs
+        np.testing.assert_array_equal(others, 5.0 if per_row else 10.0)

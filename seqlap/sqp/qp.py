@@ -131,6 +131,7 @@ class QPStructure:
                 s_rows.append(i)
                 s_vals.append(sign)
         s_rows = np.array(s_rows)
+        self._slack_row = s_rows  # (n_s_stage,) stage row served by each slack
         r_s = (row_k[:, s_rows]).ravel()
         c_s = self.n_d + np.arange(self.n_s)
         v_s = np.tile(np.array(s_vals), n)
@@ -173,7 +174,7 @@ class QPStructure:
         g_o: np.ndarray,
         lb: np.ndarray,
         ub: np.ndarray,
-        nu_penalty: float,
+        nu_penalty: float | np.ndarray,
         C: np.ndarray | None = None,
     ) -> QP:
         """Fill the pattern.
@@ -185,7 +186,8 @@ class QPStructure:
             q: (N*na,) linear term of the step (gradient incl. regularisation).
             J_o: (N, n_o, na) reduced Jacobian; g_o: (N, n_o) row values.
             lb, ub: (N*na,) step bounds (variable bounds and trust region).
-            nu_penalty: l1 penalty weight on the slacks.
+            nu_penalty: l1 penalty weight on the slacks: one for all rows, or (n_o,) one
+                per stage row (the same on every interval).
         """
         P = self._P.copy()
         vals = H[:, self._iu, self._ju].ravel()
@@ -197,7 +199,8 @@ class QPStructure:
         P.data = self._P_map @ vals + self._P_const
         A = self._A.copy()
         A.data = self._A_map @ J_o.ravel() + self._A_const
-        c = np.concatenate([q, np.full(self.n_s, nu_penalty)])
+        nu = np.broadcast_to(np.asarray(nu_penalty, dtype=float), (self.n_o,))
+        c = np.concatenate([q, np.tile(nu[self._slack_row], self.n)])
         l = (self.lo_rows - g_o).ravel()
         u = (self.hi_rows - g_o).ravel()
         lbz = np.concatenate([lb, np.zeros(self.n_s)])

@@ -79,6 +79,13 @@ class SQPOptions:
             violation of 9e-5 that the merit rejected).
         penalty_decrease: let the l1 weight come down (halving) when it is more than
             4x what the multipliers need.
+        penalty_per_row: one l1 weight per kind of row (per row of the stage, the same
+            on every interval) instead of one for all rows; see :meth:`SQPSolver._penalty`.
+            Off by default: measured against one weight, cold solves took 26 instead
+            of 35 iterations (example, ds 10 m) but 86 instead of 73 (Berlin), the
+            rain-onset replan 8 instead of 7, wet apex 6 either way; cold
+            handling_track and Catalunya still ended at 150 iterations, with laps
+            closer to IPOPT's (+0.036 and +0.046 s against +0.128 and +0.090 s).
         max_violation_f_step: largest row violation (NLP units; or the current
             one, if larger) at which a step that the merit rejects is still taken
             for its objective decrease (a filter-like rule against the trust
@@ -110,6 +117,7 @@ class SQPOptions:
     rho: float = 100.0
     soc_max: int = 2
     penalty_decrease: bool = True
+    penalty_per_row: bool = False
     active_set: bool = True
     max_violation_f_step: float = 1e-3
     qp_settings: dict[str, Any] = field(default_factory=dict)
@@ -302,7 +310,7 @@ class SQPSolver:
         else:
             lam_o = np.zeros((n, lin_.n_o))
         radius = opt.radius_init
-        nu_pen = opt.penalty_init
+        nu_rows = np.full(ngs, float(opt.penalty_init))  # l1 weight of each stage row
         history: list[dict[str, Any]] = []
         timings = {"derivatives": 0.0, "condense": 0.0, "qp": 0.0, "merit": 0.0}
         qp_iter_total = 0
@@ -336,12 +344,13 @@ class SQPSolver:
             if it == opt.max_iter:
                 break
             # ---- QP
-            nu_pen = self._penalty(nu_pen, lam_o, lin.lam_local)
+            nu_rows = self._penalty(nu_rows, lam_o, lin.lam_local)
+            nu_o = nu_rows[lin_.oth_r]
             wa = w[self.a_idx]
             lb = np.maximum(nlp.lbw[self.a_idx] - wa, -radius)
             ub = np.minimum(nlp.ubw[self.a_idx] - wa, radius)
             q = lin.q.ravel() + (self.Q_aa @ wa)
-            qp = self.structure.build(lin.H, q, lin.J_o, lin.g_o, lb, ub, nu_pen, lin.C)
+            qp = self.structure.build(lin.H, q, lin.J_o, lin.g_o, lb, ub, nu_o, lin.C)
             res = self.backend.solve(qp, z_warm, y_warm)
             qp_iter_total += res.iterations
             timings["qp"] += res.time_s
@@ -360,11 +369,12 @@ class SQPSolver:
             d = res.z[: self.structure.n_d]
             dm = d.reshape(n, na)
             quad = float(q @ d + 0.5 * d @ sym_matvec(qp.P, res.z)[: self.structure.n_d])
-            viol0 = self._violation(lin.g)
-            viol0_sum = float(viol0.sum())
+            # weighted violations: sum over rows of their l1 weight times the violation
+            viol0_sum = float(np.sum(self._violation(lin.g) @ nu_rows))
             r_lin = qp.A[:, : self.structure.n_d] @ d
-            viol_lin = float(np.sum(np.maximum(qp.l - r_lin, 0.0) + np.maximum(r_lin - qp.u, 0.0)))
-            pred = -quad + nu_pen * (viol0_sum - viol_lin)
+            viol_lin_rows = np.maximum(qp.l - r_lin, 0.0) + np.maximum(r_lin - qp.u, 0.0)
+            viol_lin = float(np.sum(viol_lin_rows.reshape(n, -1) @ nu_o))
+            pred = -quad + (viol0_sum - viol_lin)
             pred_f = -quad
             if lin.H_exact is not None:
                 # the augmentation credits 0.5*rho*(|r_A|^2 - |J_A d + r_A|^2) to the
@@ -374,15 +384,14 @@ class SQPSolver:
                     + 0.5 * np.einsum("ka,kab,kb->", dm, lin.H_exact, dm)
                     + 0.5 * d @ (self.Q_aa @ d)
                 )
-                pred_x = -quad_x + nu_pen * (viol0_sum - viol_lin)
+                pred_x = -quad_x + (viol0_sum - viol_lin)
                 pred_f = -quad_x
                 if pred_x > 0.0:
                     pred = pred_x
             w_trial = self._step(w, dm, lin)
             f_t, g_t = self._values_at(w_trial, P)
-            viol_t = float(self._violation(g_t).sum())
-            phi0 = lin.f + nu_pen * viol0_sum
-            phi_t = f_t + nu_pen * viol_t
+            phi0 = lin.f + viol0_sum
+            phi_t = f_t + float(np.sum(self._violation(g_t) @ nu_rows))
             ared = phi0 - phi_t
             ratio = ared / pred if pred > 0 else (1.0 if ared >= 0 else -1.0)
             step_inf = float(np.max(np.abs(d), initial=0.0))
@@ -403,7 +412,7 @@ class SQPSolver:
                     q2 = q
                     if lin.aug is not None:
                         q2 = lin_.augmented_gradient(lin, g_soc).ravel() + (self.Q_aa @ wa)
-                    qp2 = self.structure.build(lin.H, q2, lin.J_o, g_soc, lb, ub, nu_pen, lin.C)
+                    qp2 = self.structure.build(lin.H, q2, lin.J_o, g_soc, lb, ub, nu_o, lin.C)
                     res2 = self.backend.solve(qp2, z_j, y_j)
                     qp_iter_total += res2.iterations
                     timings["qp"] += res2.time_s
@@ -414,7 +423,7 @@ class SQPSolver:
                     z_j, y_j = res2.z, res2.y
                     w_soc = self._step(w, d_j, lin, de)
                     f_s, g_j = self._values_at(w_soc, P)
-                    phi_s = f_s + nu_pen * float(self._violation(g_j).sum())
+                    phi_s = f_s + float(np.sum(self._violation(g_j) @ nu_rows))
                     ratio_s = (phi0 - phi_s) / pred if pred > 0 else -1.0
                     if ratio_s >= opt.eta:
                         w_trial, ratio, res, phi_t = w_soc, ratio_s, res2, phi_s
@@ -428,7 +437,7 @@ class SQPSolver:
                 # still the first trial point (a correction replaces it only when taken)
                 accepted, note = True, "f-step"
             record = self._record(it, lin.f, kkt, step_inf, radius, res, ratio, note)
-            record["penalty"] = nu_pen
+            record["penalty"] = float(nu_rows.max())
             record["pred"], record["ared"] = pred, ared
             record["accepted"] = bool(accepted)
             history.append(record)
@@ -472,26 +481,45 @@ class SQPSolver:
             qp_layer={k: v - layer0[k] for k, v in getattr(self.backend, "stats", {}).items()},
         )
 
-    def _penalty(self, nu: float, lam_o: np.ndarray, lam_local: np.ndarray) -> float:
-        """l1 penalty weight: above twice the largest multiplier; with
-        ``penalty_decrease`` halved while it exceeds four times that.
+    def _penalty(self, nu: np.ndarray, lam_o: np.ndarray, lam_local: np.ndarray) -> np.ndarray:
+        """l1 weights (n_gs,) of the stage rows: above twice the largest multiplier
+        (of that row on any interval with ``penalty_per_row``, else of any row); with
+        ``penalty_decrease`` halved while they exceed four times that.
+
+        Why per row: one weight for all rows leaves the collocation rows of the yaw
+        rate, whose multipliers are ~1e-3 to 0.2, at the weight cont_v's (~5) needs
+        (32 in the crawl of the cold handling_track solve), and their second-order
+        errors at each trial point outweigh the objective's decrease many times over.
 
         Multipliers of rows the last QP left elastic sit at the old weight (a slack's
         dual is nu - |y| >= 0); they say nothing about the true multiplier and are
         left out, else the weight would double at every iteration while a row stays
         unsatisfiable inside the trust region, and the merit would end up measuring
-        feasibility alone.
+        feasibility alone.  A kind of row with an elastic row gets at least the weight
+        the largest multiplier of all rows asks for.
         """
-        free = np.abs(lam_o)
-        free = free[free < 0.9 * nu]
-        lam_max = max(np.max(free, initial=0.0), np.max(np.abs(lam_local), initial=0.0))
-        target = 2.0 * lam_max + 1.0
-        if self.options.penalty_decrease and target < 0.25 * nu:
+        lin_ = self.lin
+        nu_o = nu[lin_.oth_r]
+        lam_abs = np.abs(lam_o)
+        elastic = lam_abs >= 0.9 * nu_o
+        lam_rows = np.zeros_like(nu)
+        lam_rows[lin_.oth_r] = np.max(np.where(elastic, 0.0, lam_abs), axis=0, initial=0.0)
+        lam_rows[lin_.loc_r] = np.max(np.abs(lam_local), axis=0, initial=0.0)
+        target = 2.0 * lam_rows + 1.0
+        overall = float(np.max(target))
+        if not self.options.penalty_per_row:
+            target = np.full_like(nu, overall)
+        else:
+            has_elastic = np.zeros(nu.shape, dtype=bool)
+            has_elastic[lin_.oth_r] = elastic.any(axis=0)
+            target = np.where(has_elastic, np.maximum(target, overall), target)
+        grown = np.minimum(np.maximum(nu, target), self.options.penalty_max)
+        if self.options.penalty_decrease:
             # halve towards the multipliers: a weight left large by early estimates
             # makes the merit measure feasibility only (cold ds = 6 m: 150 against
             # multipliers of 5) and rejects good steps on second-order violations
-            return max(target, 0.5 * nu)
-        return min(max(nu, target), self.options.penalty_max)
+            return np.where(target < 0.25 * nu, np.maximum(target, 0.5 * nu), grown)
+        return grown
 
     def _objective_step(self, f0: float, f_t: float, g_t: np.ndarray, pred_f: float, kkt) -> bool:
         """Whether a step the merit rejected is taken for its objective decrease.
