@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -42,6 +43,9 @@ SOLVERS = ("sqp", "ipopt")
 QP_BACKENDS = ("osqp", "clarabel", "piqp", "cvxpy")
 DEFAULT_SOLVER = "sqp"
 DEFAULT_QP = "piqp"
+#: Window solvers a planner keeps (the most recently used): each holds its QP
+#: solver's factorisations, and a car replans windows at ever new places.
+WINDOW_SOLVERS_KEPT = 8
 
 
 def _sqp_stats(res: Any) -> dict[str, Any]:
@@ -142,7 +146,7 @@ class Planner:
             self.track, self.model, self.basis.kind, self.basis.n_coeffs, tyre_friction
         )
         self._options = dict(solver_options or {})
-        self._windows: dict[tuple[int, int], tuple[Any, Any]] = {}
+        self._windows: OrderedDict[tuple[int, int], tuple[Any, Any]] = OrderedDict()
         self._solver = self._make_solver(self.nlp, compiled=True)
         self.build_time_s = time.perf_counter() - t0
         self.friction = _as_friction(friction)
@@ -258,10 +262,14 @@ class Planner:
         s_start, length = (float(v) for v in window)
         win = make_window(self.nlp, s_start, length)
         key = (win.k0, win.m)
-        if key not in self._windows:
+        if key in self._windows:
+            self._windows.move_to_end(key)
+        else:
             # a window is smaller and built on first use: IPOPT's JIT compile is not
             # worth its seconds there
             self._windows[key] = (win, self._make_solver(win.nlp, compiled=False))
+            while len(self._windows) > WINDOW_SOLVERS_KEPT:
+                self._windows.popitem(last=False)
         return self._windows[key]
 
     def _make_solver(self, nlp, *, compiled: bool) -> Any:

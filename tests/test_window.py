@@ -115,3 +115,16 @@ def test_sqp_failure_falls_back_to_ipopt_and_says_so() -> None:
     own = bare.solve()
     assert own.status == "max_iterations" and own.solver == "sqp"
     assert "fallback_from" not in own.stats and own.summary()["fallback_from"] is None
+
+
+def test_a_planner_keeps_a_bounded_number_of_window_solvers() -> None:
+    from seqlap.planner import WINDOW_SOLVERS_KEPT
+
+    planner = Planner(Track.example(ds_m=10.0), "devbot", 1.0, solver="sqp")
+    first = planner._window_solver((0.0, 200.0))
+    for k in range(1, WINDOW_SOLVERS_KEPT + 3):
+        planner._window_solver((50.0 * k, 200.0))
+        if k == 2:
+            assert planner._window_solver((0.0, 200.0)) is first  # reused, now the newest
+    assert len(planner._windows) == WINDOW_SOLVERS_KEPT
+    assert planner._window_solver((0.0, 200.0)) is not first  # dropped as the oldest, rebuilt
