@@ -321,8 +321,9 @@ class _KKTLayout:
             data0[self.diag_bot] = np.where(active, 0.0, -1.0)
             K0 = sp.csc_matrix((data0, self.indices, self.indptr), shape=(self.dim, self.dim))
             scale = max(1.0, float(np.max(np.abs(rhs))))
+            diag0 = K0.diagonal()
             for _ in range(4):
-                r = rhs - sym_matvec(K0, x)
+                r = rhs - sym_matvec(K0, x, diag0)
                 res = float(np.max(np.abs(r)))
                 if not np.isfinite(res) or res <= 1e-12 * scale:
                     break

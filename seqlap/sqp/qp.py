@@ -24,10 +24,12 @@ import numpy as np
 import scipy.sparse as sp
 
 
-def sym_matvec(P_upper: sp.spmatrix, z: np.ndarray) -> np.ndarray:
+def sym_matvec(P_upper: sp.spmatrix, z: np.ndarray, diag: np.ndarray | None = None) -> np.ndarray:
     """(P + P' - diag P) z: the product with the symmetric matrix whose upper
-    triangle ``P_upper`` holds (the QPs' storage of P)."""
-    return P_upper @ z + P_upper.T @ z - P_upper.diagonal() * z
+    triangle ``P_upper`` holds (the QPs' storage of P); ``diag`` is P's diagonal
+    when the caller has it (extracting it costs as much as the product)."""
+    d = P_upper.diagonal() if diag is None else diag
+    return P_upper @ z + P_upper.T @ z - d * z
 
 
 def _upper(M: sp.spmatrix) -> sp.csc_matrix:
