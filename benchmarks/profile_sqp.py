@@ -1,10 +1,11 @@
 """Where one SQP replan's time goes: pyinstrument profile of a warm Berlin replan.
 
 The first plan is a cold IPOPT solve of the scenario's first friction (not profiled),
-handed to an SQP planner with ``Planner.adopt``; the SQP replan after the scenario's
-update is profiled.  Prints the SQP's per-phase timings, the active-set statistics
-of the QP layer and the pyinstrument tree, and writes them to
-``benchmarks/results/profile_berlin_sqp.txt``.
+handed to an SQP planner with ``Planner.adopt``, which first solves that plan's own
+problem (not profiled, so that its QP layer holds the plan's active set, as in a
+stream of replans); the SQP replan after the scenario's update is profiled.
+Prints the SQP's per-phase timings, the active-set statistics of the QP layer and
+the pyinstrument tree, and writes them to ``benchmarks/results/profile_berlin_sqp.txt``.
 
     python benchmarks/profile_sqp.py [--scenario PATH] [--qp piqp]
 
@@ -42,6 +43,10 @@ def main(argv: list[str] | None = None) -> int:
     first = Planner(sc.track_path, sc.vehicle, sc.friction, ds=args.ds, solver="ipopt")
     plan = first.solve()
     sqp = Planner(first.track, sc.vehicle, sc.friction, solver="sqp", qp=args.qp)
+    # as in a stream of replans (and in compare.py): the plan's own problem solved
+    # first, unprofiled, so the QP layer holds the plan's active set
+    sqp.adopt(plan)
+    sqp.replan(None)
     sqp.adopt(plan)
     profiler = Profiler()
     profiler.start()
