@@ -370,11 +370,11 @@ class SQPSolver:
             dm = d.reshape(n, na)
             quad = float(q @ d + 0.5 * d @ sym_matvec(qp.P, res.z)[: self.structure.n_d])
             # weighted violations: sum over rows of their l1 weight times the violation
-            viol0_sum = float(np.sum(self._violation(lin.g) @ nu_rows))
+            pen0 = float(np.sum(self._violation(lin.g) @ nu_rows))
             r_lin = qp.A[:, : self.structure.n_d] @ d
             viol_lin_rows = np.maximum(qp.l - r_lin, 0.0) + np.maximum(r_lin - qp.u, 0.0)
-            viol_lin = float(np.sum(viol_lin_rows.reshape(n, -1) @ nu_o))
-            pred = -quad + (viol0_sum - viol_lin)
+            pen_lin = float(np.sum(viol_lin_rows.reshape(n, -1) @ nu_o))
+            pred = -quad + (pen0 - pen_lin)
             pred_f = -quad
             if lin.H_exact is not None:
                 # the augmentation credits 0.5*rho*(|r_A|^2 - |J_A d + r_A|^2) to the
@@ -384,13 +384,13 @@ class SQPSolver:
                     + 0.5 * np.einsum("ka,kab,kb->", dm, lin.H_exact, dm)
                     + 0.5 * d @ (self.Q_aa @ d)
                 )
-                pred_x = -quad_x + (viol0_sum - viol_lin)
+                pred_x = -quad_x + (pen0 - pen_lin)
                 pred_f = -quad_x
                 if pred_x > 0.0:
                     pred = pred_x
             w_trial = self._step(w, dm, lin)
             f_t, g_t = self._values_at(w_trial, P)
-            phi0 = lin.f + viol0_sum
+            phi0 = lin.f + pen0
             phi_t = f_t + float(np.sum(self._violation(g_t) @ nu_rows))
             ared = phi0 - phi_t
             ratio = ared / pred if pred > 0 else (1.0 if ared >= 0 else -1.0)
