@@ -6,7 +6,9 @@ one after the other (centre uniform on the track surface, radius 3..15 m, mu uni
 in 0.3..1.2), each applied on top of the map so far and replanned warm from the
 previous plan with ``--solver``.
 Every ``--check-every``-th update is also solved cold with IPOPT, and the lap-time
-difference to the warm replan is reported (goal: within 0.01 s).
+difference to the warm replan is reported (goal: within 0.01 s; counted both ways,
+and as "not slower than cold by more than 0.01 s", since a warm start that beats
+the cold solve found the better local optimum).
 
 Prints one line per update and the distribution of replan times (update to
 solution: patching, refitting and solving).  Seeded (``--seed``), so a run can be
@@ -111,6 +113,9 @@ def main(argv: list[str] | None = None) -> int:
             f"cold IPOPT checks: {len(gaps)}; warm - cold lap time: "
             + ", ".join(f"{g:+.4f}" for g in gaps)
             + f" s; within 0.01 s: {sum(abs(g) <= 0.01 for g in gaps)}/{len(gaps)}"
+            # the worry behind the goal is a warm start stuck in a worse optimum
+            + f"; not slower than cold by more than 0.01 s: {sum(g <= 0.01 for g in gaps)}"
+            + f"/{len(gaps)}"
         )
     return 0 if failures == 0 else 1
 
