@@ -217,7 +217,8 @@ class Planner:
                 entry and exit pinned to the current plan (see
                 :mod:`seqlap.window`), and return the stitched lap.  Needs a
                 previous solution; the window's solver is built on first use and
-                kept for later replans of the same stretch.
+                kept for later replans of the same stretch (the solvers of the
+                ``WINDOW_SOLVERS_KEPT`` most recently used stretches are kept).
 
         Returns:
             The new solution; ``stats`` holds ``fit_time_s`` and the total time from
