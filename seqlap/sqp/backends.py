@@ -150,11 +150,7 @@ class ClarabelBackend(QPBackend):
         """Stack [A_eq; A_up; -A_lo; I_ub; -I_lb] once; remember the index maps."""
         m = qp.A.shape[0]
         n = qp.P.shape[0]
-        eq = qp.equality_rows
-        up = ~eq & np.isfinite(qp.u)
-        lo = ~eq & np.isfinite(qp.l)
-        ub = np.isfinite(qp.ub)
-        lb = np.isfinite(qp.lb)
+        eq, up, lo, ub, lb = qp.bound_masks()
         eye = sp.identity(n, format="csr")
         Ar = qp.A.tocsr()
         blocks = [Ar[eq], Ar[up], -Ar[lo], eye[ub], -eye[lb]]
@@ -204,15 +200,8 @@ class ClarabelBackend(QPBackend):
         return QPResult(status, z, y, yb, int(sol.iterations), elapsed)
 
     def _pattern_changed(self, qp: QP) -> bool:
-        eq, up, lo, ub, lb, _, _ = self._layout
-        e2 = qp.equality_rows
-        return not (
-            np.array_equal(eq, e2)
-            and np.array_equal(up, ~e2 & np.isfinite(qp.u))
-            and np.array_equal(lo, ~e2 & np.isfinite(qp.l))
-            and np.array_equal(ub, np.isfinite(qp.ub))
-            and np.array_equal(lb, np.isfinite(qp.lb))
-        )
+        masks = zip(self._layout[:5], qp.bound_masks(), strict=True)
+        return not all(np.array_equal(old, new) for old, new in masks)
 
     def _stacked(self, qp: QP) -> sp.csc_matrix:
         eq, up, lo, ub, lb, _, n = self._layout

@@ -246,18 +246,11 @@ class CvxpyBackend(QPBackend):
         self.last_shift = 0.0
 
     # ---- building -------------------------------------------------------------------
-    @staticmethod
-    def _masks(qp: QP):
-        eq = qp.equality_rows
-        up = ~eq & np.isfinite(qp.u)
-        lo = ~eq & np.isfinite(qp.l)
-        return eq, up, lo, np.isfinite(qp.ub), np.isfinite(qp.lb)
-
     def _signature(self, qp: QP):
         return (
             qp.P.shape,
             qp.A.shape,
-            tuple(m.tobytes() for m in self._masks(qp)),
+            tuple(m.tobytes() for m in qp.bound_masks()),
         )
 
     def _same_pattern(self, qp: QP) -> bool:
@@ -275,7 +268,7 @@ class CvxpyBackend(QPBackend):
         n = qp.P.shape[0]
         m = qp.A.shape[0]
         K = self.chunk_rows
-        eq, up, lo, ub, lb = self._masks(qp)
+        eq, up, lo, ub, lb = qp.bound_masks()
         factor = _Factor(qp.P, self.dense_block_max)
         z = cp.Variable(n, name="z")
         t = cp.Variable(name="t")

@@ -58,6 +58,18 @@ class QP:
         """(m,) mask of the rows with equal, finite bounds l = u."""
         return np.isfinite(self.l) & (self.l == self.u)
 
+    def bound_masks(self) -> tuple[np.ndarray, ...]:
+        """Masks (eq, up, lo, ub, lb): equality rows; the other rows with a finite
+        upper / lower bound; variables with a finite upper / lower bound."""
+        eq = self.equality_rows
+        return (
+            eq,
+            ~eq & np.isfinite(self.u),
+            ~eq & np.isfinite(self.l),
+            np.isfinite(self.ub),
+            np.isfinite(self.lb),
+        )
+
 
 class QPStructure:
     """Fixed QP pattern for one NLP's condensed linearisation.
