@@ -108,8 +108,9 @@ class ActiveSetQP(QPBackend):
             # a start point is not a solution: a row it violates is guessed held at the
             # violated bound (the step restores it), not elastic
             eq = qp.equality_rows
-            rows[rows == _ELASTIC_LO] = np.where(eq, _EQUAL, _LOWER)[rows == _ELASTIC_LO]
-            rows[rows == _ELASTIC_HI] = np.where(eq, _EQUAL, _UPPER)[rows == _ELASTIC_HI]
+            lo, hi = rows == _ELASTIC_LO, rows == _ELASTIC_HI
+            rows[lo] = np.where(eq[lo], _EQUAL, _LOWER)
+            rows[hi] = np.where(eq[hi], _EQUAL, _UPPER)
             self._rows = rows
         n_lin = 0
         if self._rows is not None:
