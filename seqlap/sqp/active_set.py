@@ -104,14 +104,7 @@ class ActiveSetQP(QPBackend):
             self.forget()
         lay = self._layout
         if z0 is not None and y0 is not None and self._rows is None:
-            rows, self._bounds = lay.classify(qp, z0[: qp.n_d], y0, _bound_duals(qp, z0, y0))
-            # a start point is not a solution: a row it violates is guessed held at the
-            # violated bound (the step restores it), not elastic
-            eq = qp.equality_rows
-            lo, hi = rows == _ELASTIC_LO, rows == _ELASTIC_HI
-            rows[lo] = np.where(eq[lo], _EQUAL, _LOWER)
-            rows[hi] = np.where(eq[hi], _EQUAL, _UPPER)
-            self._rows = rows
+            self._rows, self._bounds = lay.classify(qp, z0[: qp.n_d], y0, _bound_duals(qp, z0, y0))
         n_lin = 0
         if self._rows is not None:
             out = self._rounds(qp, self._rows, self._bounds)

@@ -317,12 +317,6 @@ class SQPSolver:
         status = "max_iterations"
         z_warm = None
         y_warm = None
-        if lam_g0 is not None:
-            # the first QP's warm start: no step, the given multipliers; the active-set
-            # layer reads the start's active set from them when it holds none of its own
-            # (a plan adopted from IPOPT, a window's first solve)
-            z_warm = np.zeros(self.structure.n_z)
-            y_warm = lam_o.ravel().copy()
         kkt = {"primal": np.inf, "dual": np.inf, "compl": np.inf}
         lin = None
         it = 0
