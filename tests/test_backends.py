@@ -241,6 +241,22 @@ def test_second_solve_with_new_values_matches_a_fresh_solve(name):
         assert be.builds == 1  # only the parameter values changed
 
 
+@pytest.mark.parametrize("name", list(BACKENDS))
+def test_a_back_end_leaves_the_qps_it_solved_unchanged(name):
+    # OSQP keeps the arrays it is set up with and writes later updates into them
+    qp1 = random_qp(seed=1)[0]
+
+    def arrays():  # looked up again: a back end may replace P.data, not only write it
+        return (qp1.P.data, qp1.c, qp1.A.data, qp1.l, qp1.u, qp1.lb, qp1.ub)
+
+    before = [a.copy() for a in arrays()]
+    be = make_backend(name, BACKENDS[name])
+    be.solve(qp1)
+    be.solve(_perturbed(qp1, seed=3))
+    for old, now in zip(before, arrays(), strict=True):
+        np.testing.assert_array_equal(old, now)
+
+
 def test_cvxpy_rebuilds_when_the_finite_bounds_change():
     qp, z, _, _ = random_qp(seed=4)
     be = make_backend("cvxpy")

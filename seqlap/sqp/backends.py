@@ -94,7 +94,9 @@ class OSQPBackend(QPBackend):
         m = qp.A.shape[0]
         if self._solver is None:
             self._solver = osqp.OSQP()
-            self._solver.setup(qp.P, qp.c, A, l, u, **self.settings)
+            # copies: OSQP keeps the arrays it is set up with and writes later
+            # updates into them (measured: the first QP's P.data changed)
+            self._solver.setup(qp.P.copy(), qp.c.copy(), A, l, u, **self.settings)
         else:
             self._solver.update(q=qp.c, l=l, u=u, Px=qp.P.data, Ax=A.data)
         if z0 is not None:
