@@ -476,7 +476,14 @@ def _build_track(
     raw_right = points - normals * w_right[:, None]
 
     cum_raw = np.concatenate(([0.0], np.cumsum(seg_len)))
-    s_interp, xy_interp = _interpolate_closed(points, cum_raw)
+    if smoothing == 0.0:
+        # an exact centre line: the spline interpolates the raw points themselves.
+        # Through the 1 m linear interpolation it would follow the chords, with a kink
+        # at each raw point (measured on a 40 m circle given by 400 points: curvature
+        # 0.0225-0.0309 1/m instead of 0.025)
+        s_interp, xy_interp = cum_raw, np.vstack((points, points[:1]))
+    else:
+        s_interp, xy_interp = _interpolate_closed(points, cum_raw)
     step_m = s_interp[1] - s_interp[0]
     window_m = 10.0 + 2.0 * float(max(w_left.max(), w_right.max()))
     for round_no in range(_ADAPT_ROUNDS + 1):
