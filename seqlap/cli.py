@@ -243,7 +243,8 @@ def _progress(args: argparse.Namespace):
         if args.verbose:
             line += (
                 f"  |d| {record['step']:.1e}  radius {record['radius']:.1e}  "
-                f"ratio {record['ratio']:+.2f}  qp {record['qp_iter']} it "
+                f"ratio {record['ratio']:+.2f}  elastic {record.get('elastic', 0)}  "
+                f"qp {record['qp_iter']} it "
                 f"{1e3 * record['qp_time_s']:.0f} ms {record['qp_status']} {record['note']}"
             )
         print(line, file=sys.stderr, flush=True)

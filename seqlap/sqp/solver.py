@@ -50,6 +50,11 @@ QP_DEFAULTS: dict[str, dict[str, Any]] = {
 }
 
 
+#: A linearised row violated by more than this (scaled units) at the QP's step counts
+#: as elastic in the iteration log.
+ELASTIC_TOL = 1e-8
+
+
 @dataclass(frozen=True)
 class SQPOptions:
     """Settings of the SQP (scaled units unless stated).
@@ -321,6 +326,7 @@ class SQPSolver:
         lin = None
         it = 0
         need_lin = True
+        qp_failed = False
         for it in range(opt.max_iter + 1):
             if need_lin:
                 lin = lin_.evaluate(w, P, lam_o)
@@ -356,7 +362,7 @@ class SQPSolver:
                 need_lin = False
                 z_warm = y_warm = None
                 if radius < opt.radius_min:
-                    status = "failed"
+                    qp_failed = True  # the back end failed, not the NLP's feasibility
                     break
                 continue
             t_m = time.perf_counter()
@@ -433,6 +439,8 @@ class SQPSolver:
             record = self._record(it, lin.f, kkt, step_inf, radius, res, ratio, note)
             record["penalty"] = float(nu_rows.max())
             record["pred"], record["ared"] = pred, ared
+            # rows the QP left violated (elastic): the linearisation is infeasible there
+            record["elastic"] = int(np.count_nonzero(viol_lin_rows > ELASTIC_TOL))
             record["accepted"] = bool(accepted)
             history.append(record)
             self._emit(record)
@@ -456,7 +464,7 @@ class SQPSolver:
         else:  # pragma: no cover - loop always breaks
             pass
         if status != "optimal":
-            status = self._final_status(kkt, radius)
+            status = self._final_status(kkt, radius, qp_failed)
         lam_g = np.zeros((n, ngs))
         if lin is not None:
             lam_g[:, lin_.loc_r] = lin.lam_local
@@ -537,7 +545,13 @@ class SQPSolver:
         viol_t = float(np.max(self._violation(g_t), initial=0.0))
         return viol_t <= max(opt.max_violation_f_step, kkt["primal"])
 
-    def _final_status(self, kkt: dict[str, float], radius: float) -> str:
+    def _final_status(self, kkt: dict[str, float], radius: float, qp_failed: bool) -> str:
+        """Status of a solve that did not reach ``optimal``: ``acceptable`` within the
+        looser tolerances; ``failed`` when the QP back end kept failing until the
+        trust region collapsed (that says nothing about the NLP: the elastic QP is
+        always feasible); ``infeasible`` when the merit could not be reduced any more
+        at a point that violates the rows (a minimiser of the l1 merit that is not
+        feasible); else ``max_iterations``."""
         opt = self.options
         if (
             kkt["primal"] <= opt.acceptable_primal
@@ -545,6 +559,8 @@ class SQPSolver:
             and kkt["compl"] <= opt.acceptable_compl
         ):
             return "acceptable"
+        if qp_failed:
+            return "failed"
         if radius < opt.radius_min:
             return "infeasible" if kkt["primal"] > opt.acceptable_primal else "failed"
         return "max_iterations"
