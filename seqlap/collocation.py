@@ -41,7 +41,7 @@ import scipy.sparse as sp
 
 from seqlap.errors import InputError
 from seqlap.friction import FrictionBasis, FrictionMap, WheelFriction, WheelFrictionFitter
-from seqlap.model import STATES, VehicleModel
+from seqlap.model import STATES, WHEELS, VehicleModel
 
 #: Degree of the collocation polynomial (Gauss-Legendre points).
 DEGREE = 3
@@ -468,6 +468,41 @@ class CollocationNLP:
     def flat_parameters(self, params: np.ndarray) -> np.ndarray:
         """(N, n_p) stage parameters as the flat vector the symbolic NLP takes."""
         return np.asarray(params, dtype=float).reshape(self.n_intervals, self.n_p).ravel()
+
+    def wheel_mu(self, params: np.ndarray, n_m: np.ndarray) -> np.ndarray:
+        """Fitted friction (N, K, 4) of each wheel with the car at offsets ``n_m``
+        (N, K) [m] from the reference line, per interval (what the Kamm rows use)."""
+        d, nc = DEGREE, self.friction.n_coeffs
+        coeffs = params[:, d + 5 : d + 5 + 4 * nc].reshape(-1, 4, nc)
+        if self.friction.kind == "linear":
+            basis = np.stack([np.ones_like(n_m), n_m], axis=-1)  # (N, K, 2)
+        else:
+            centres = params[:, d + 5 + 4 * nc : d + 5 + 5 * nc]
+            sigma = params[:, -1]
+            basis = np.exp(
+                -((n_m[:, :, None] - centres[:, None, :]) ** 2) / (2.0 * sigma[:, None, None] ** 2)
+            )
+        return np.einsum("kjc,kwc->kjw", basis, coeffs)
+
+    def no_grip(self, params: np.ndarray, n_offsets: int = 41) -> list[str]:
+        """Where a wheel has no friction anywhere across the drivable width.
+
+        A wheel whose fitted mu is <= 0 at every offset between the lateral bounds
+        can transmit no force there, but its Kamm row asks for at least
+        ``KAMM_EPS_N`` of force within mu * F_z: no trajectory satisfies it, so the
+        NLP is infeasible (for instance a mu = 0 patch across the whole track).
+        Returns one line per such grid point (``s = 120.0 m: wheels rl, rr``); the
+        offsets are sampled at ``n_offsets`` points.
+        """
+        frac = np.linspace(0.0, 1.0, n_offsets)
+        n_m = self.n_lo_m[:, None] + frac[None, :] * (self.n_hi_m - self.n_lo_m)[:, None]
+        best = self.wheel_mu(np.asarray(params, dtype=float), n_m).max(axis=1)  # (N, 4)
+        s_m = np.arange(self.n_intervals) * self.ds_m
+        return [
+            f"s = {s_m[k]:.1f} m: wheels " + ", ".join(WHEELS[i] for i in np.flatnonzero(row))
+            for k, row in enumerate(best <= 0.0)
+            if row.any()
+        ]
 
     def lap_time(self, w: np.ndarray, params: np.ndarray) -> float:
         """Lap time [s] of a scaled variable vector, without the regularisation."""

@@ -12,7 +12,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from seqlap.collocation import DEGREE, CollocationNLP
+from seqlap.collocation import CollocationNLP
 
 #: Share of the friction circle the guess assumes usable (the degressive tyre and
 #: the load transfer take the rest).
@@ -165,21 +165,6 @@ AVOID_BLEND_M = 6.0
 AVOID_CANDIDATES = 41
 
 
-def wheel_mu(nlp: CollocationNLP, params: np.ndarray, n_m: np.ndarray) -> np.ndarray:
-    """Fitted friction (N, K, 4) of each wheel for offsets ``n_m`` (N, K) [m]."""
-    d, nc = DEGREE, nlp.friction.n_coeffs
-    coeffs = params[:, d + 5 : d + 5 + 4 * nc].reshape(-1, 4, nc)
-    if nlp.friction.kind == "linear":
-        basis = np.stack([np.ones_like(n_m), n_m], axis=-1)  # (N, K, 2)
-    else:
-        centres = params[:, d + 5 + 4 * nc : d + 5 + 5 * nc]
-        sigma = params[:, -1]
-        basis = np.exp(
-            -((n_m[:, :, None] - centres[:, None, :]) ** 2) / (2.0 * sigma[:, None, None] ** 2)
-        )
-    return np.einsum("kjc,kwc->kjw", basis, coeffs)
-
-
 def lateral_offset(nlp: CollocationNLP, params: np.ndarray) -> np.ndarray:
     """Offset n [m] (N,) of the guess: 0, except around low-friction spots.
 
@@ -193,8 +178,8 @@ def lateral_offset(nlp: CollocationNLP, params: np.ndarray) -> np.ndarray:
     frac = np.linspace(0.0, 1.0, AVOID_CANDIDATES)
     cand = n_lo[:, None] + frac[None, :] * (n_hi - n_lo)[:, None]  # (N, K)
     zero = np.clip(0.0, n_lo, n_hi)
-    grip = wheel_mu(nlp, params, cand).min(axis=2)  # (N, K)
-    grip0 = wheel_mu(nlp, params, zero[:, None]).min(axis=2)[:, 0]
+    grip = nlp.wheel_mu(params, cand).min(axis=2)  # (N, K)
+    grip0 = nlp.wheel_mu(params, zero[:, None]).min(axis=2)[:, 0]
     best = grip.max(axis=1)
     bad = best - grip0 >= AVOID_GAIN
     if not np.any(bad):

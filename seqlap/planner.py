@@ -19,6 +19,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +47,17 @@ DEFAULT_QP = "piqp"
 #: Window solvers a planner keeps (the most recently used): each holds its QP
 #: solver's factorisations, and a car replans windows at ever new places.
 WINDOW_SOLVERS_KEPT = 8
+
+
+@dataclass(frozen=True)
+class _NotRun:
+    """The result of a solve that was not run because the NLP is certainly infeasible."""
+
+    status: str = "infeasible"
+    iterations: int = 0
+
+
+_NOT_RUN = _NotRun()
 
 
 def _sqp_stats(res: Any) -> dict[str, Any]:
@@ -286,6 +298,9 @@ class Planner:
     def _run_window(self, params, window, *, fit_time_s: float, t_start: float) -> Solution:
         """Solve one window from the last plan and stitch it into the lap."""
         last = self._last
+        certain = self._certainly_infeasible(params, last.w, last.lam_g, fit_time_s, t_start)
+        if certain is not None:
+            return certain  # the stitched lap keeps the gripless points, wherever they are
         win, solver = self._window_solver(window)
         p_win = win.params(params)
         w0, lam0 = win.start(last.w, last.lam_g)
@@ -320,8 +335,33 @@ class Planner:
             params, w, res, lam_g, stats, self.solver_name, self.qp_name, res.solve_time_s
         )
 
+    def _certainly_infeasible(
+        self, params, w0, lam, fit_time_s: float, t_start: float
+    ) -> Solution | None:
+        """An ``infeasible`` Solution at the start ``w0`` when a wheel has no friction
+        across the whole width somewhere (:meth:`CollocationNLP.no_grip`), else None;
+        no solver is run then (none could succeed), and ``stats["reason"]`` says where."""
+        no_grip = self.nlp.no_grip(params)
+        if not no_grip:
+            return None
+        more = "; ..." if len(no_grip) > 3 else ""
+        reason = (
+            f"infeasible: no friction across the whole width at {len(no_grip)} grid "
+            f"point(s) ({'; '.join(no_grip[:3])}{more}); a wheel there can transmit no force"
+        )
+        log.warning("%s", reason)
+        stats = {"reason": reason, "fit_time_s": fit_time_s}
+        stats["total_time_s"] = time.perf_counter() - t_start
+        lam_g = np.zeros(self.nlp.n_g) if lam is None else lam
+        return self._solution(
+            params, w0, _NOT_RUN, lam_g, stats, self.solver_name, self.qp_name, 0.0
+        )
+
     def _run(self, params, w0, lam, *, fit_time_s: float, t_start: float) -> Solution:
         solver, qp = self.solver_name, self.qp_name
+        certain = self._certainly_infeasible(params, w0, lam, fit_time_s, t_start)
+        if certain is not None:
+            return certain
         if self.solver_name == "sqp":
             res = self._solver.solve(params, w0, lam)
             lam_g = res.lam_g
