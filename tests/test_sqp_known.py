@@ -1,0 +1,196 @@
+"""The SQP on small problems with known solutions, and its statuses.
+
+On a circular track with constant friction the time-optimal lap is a steady state:
+constant speed on the inside edge.  The steady states are computed independently of
+the lap's transcription, as a nine-variable NLP (states and controls, steady-state
+dynamics, the same path rows, time per metre minimised), and each SQP solution must
+be a steady state that this NLP, started there, keeps as its optimum:
+
+- from the default start, where the reduced Hessian of every interval is indefinite;
+- from a start whose linearisation cannot be satisfied inside the trust region
+  (the first QPs leave rows elastic).
+
+The steady-state NLP has (at least) two local optima on this circle, measured
+12.5593 s (braking force zero) and 12.5838 s (a little brake while driving); IPOPT
+finds only the second from a grid of cold starts, and no SQP lap may be slower.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from reference.ipopt import IpoptSolver
+from seqlap.collocation import DEGREE
+from seqlap.friction import CirclePatch, FrictionMap
+from seqlap.guess import initial_guess
+from seqlap.planner import Planner
+from seqlap.sqp.backends import QPBackend, QPResult
+from seqlap.sqp.solver import SQPOptions, SQPSolver
+from seqlap.track import Track
+
+RADIUS_M, WIDTH_M = 40.0, 8.0
+
+
+def _circle(n_points: int = 400) -> Track:
+    theta = np.linspace(0.0, 2.0 * np.pi, n_points, endpoint=False)
+    half = np.full(n_points, WIDTH_M / 2)
+    x, y = RADIUS_M * np.cos(theta), RADIUS_M * np.sin(theta)
+    return Track.from_points(x, y, half, half, ds_m=5.0, smoothing=0.0, name="circle")
+
+
+@pytest.fixture(scope="module")
+def circle():
+    planner = Planner(_circle(), "devbot", 1.0, solver="sqp", fallback=False)
+    return planner
+
+
+def _steady_state(
+    planner: Planner, start: np.ndarray, warm: bool = False
+) -> tuple[float, np.ndarray]:
+    """Lap time [s] and (x, u) of the steady state IPOPT finds from ``start``
+    (physical units; ``warm``: without moving it off its bounds first): the
+    model's dynamics at zero rate of change of every state, its path rows within
+    their bounds, n within the track's bounds, time per metre minimised."""
+    nlp, model = planner.nlp, planner.nlp.model
+    # the lap time is the quadrature of sf at the collocation points: their curvature
+    # (the spline's, 1e-5 off 1/R and off the grid points')
+    kappa = float(np.mean(planner._params[:, 1 : DEGREE + 1]))
+    # the fitted friction of each wheel on the inside edge (the Gaussian fit of the
+    # constant map is 1.0019 there, not 1)
+    n_in = nlp.n_hi_m[:, None]
+    mu_wheel = nlp.wheel_mu(planner._params, n_in)[:, 0, :]
+    assert np.ptp(mu_wheel) <= 1e-9
+    scale = np.concatenate([model.x_scale, model.u_scale])
+    xu = ca.SX.sym("xu", scale.size)  # scaled, as in the lap's NLP
+    x, u = xu[:5] * scale[:5], xu[5:] * scale[5:]
+    ones = ca.DM.ones(4)
+    dxds, sf = model.dynamics(x, u, kappa, ones)
+    g = ca.vertcat(dxds / model.x_scale, model.path(x, u, mu_wheel[0], ones))
+    lbg = np.concatenate([np.zeros(5), model.path_rows.lower])
+    ubg = np.concatenate([np.zeros(5), model.path_rows.upper])
+    lbx = np.concatenate([model.x_lower, model.u_lower]) / scale
+    ubx = np.concatenate([model.x_upper, model.u_upper]) / scale
+    lbx[0], ubx[0] = np.array([np.max(nlp.n_lo_m), np.min(nlp.n_hi_m)]) / scale[0]
+    opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.tol": 1e-12}
+    if warm:  # start at ``start`` itself, not pushed into the interior of the bounds
+        opts.update(
+            {
+                "ipopt.warm_start_init_point": "yes",
+                "ipopt.mu_init": 1e-9,
+                "ipopt.bound_push": 1e-12,
+                "ipopt.bound_frac": 1e-12,
+            }
+        )
+    solver = ca.nlpsol("steady", "ipopt", {"x": xu, "f": sf, "g": g}, opts)
+    res = solver(x0=start / scale, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+    assert solver.stats()["success"]
+    return float(res["f"]) * planner.track.length_m, np.asarray(res["x"]).ravel() * scale
+
+
+def _point(planner: Planner, sol) -> np.ndarray:
+    """(x, u) of a solution's first grid point, physical units."""
+    parts = planner.nlp.unpack(sol.w)
+    return np.concatenate([parts["x"][0], parts["u"][0]])
+
+
+@pytest.fixture(scope="module")
+def steady_laps(circle) -> list[float]:
+    """Lap times [s] of the steady-state optima found from a grid of starts on the
+    centre line (speeds and steering angles), distinct to 1e-6, best first."""
+    laps: list[float] = []
+    for v in (10.0, 15.0, 20.0):
+        for delta in (0.02, 0.05, 0.08):
+            start = np.r_[0.0, 0.0, v, 0.0, v / RADIUS_M, delta, 1000.0, 0.0, 0.0]
+            lap = _steady_state(circle, start)[0]
+            if all(abs(lap - other) > 1e-6 * lap for other in laps):
+                laps.append(lap)
+    return sorted(laps)
+
+
+def _assert_steady(planner: Planner, sol, steady_laps: list[float]) -> None:
+    """The solution is a steady state on the inside edge, a local optimum of the
+    independent steady-state NLP (started there, IPOPT stays put), and no slower
+    than the steady states IPOPT finds from the grid of starts."""
+    assert sol.status == "optimal"
+    assert np.ptp(sol.v_mps) <= 1e-6 * np.mean(sol.v_mps)
+    assert np.all(np.abs(sol.n_m - planner.nlp.n_hi_m) <= 1e-6)  # left = inside
+    point = _point(planner, sol)
+    lap, xu = _steady_state(planner, point, warm=True)
+    assert np.max(np.abs(xu[:5] - point[:5]) / np.maximum(1.0, np.abs(point[:5]))) <= 1e-6
+    assert sol.lap_time_s == pytest.approx(lap, rel=1e-6)
+    assert sol.lap_time_s <= steady_laps[0] * (1.0 + 1e-6)
+
+
+def test_a_circle_is_kept_exact_without_smoothing() -> None:
+    track = _circle()
+    np.testing.assert_allclose(track.kappa_radpm, 1.0 / RADIUS_M, rtol=1e-4)
+    np.testing.assert_allclose(np.hypot(track.x_m, track.y_m), RADIUS_M, atol=1e-6)
+    assert track.length_m == pytest.approx(2.0 * np.pi * RADIUS_M, rel=1e-8)
+
+
+def test_sqp_reaches_the_steady_state_from_an_indefinite_start(circle, steady_laps) -> None:
+    assert len(steady_laps) >= 1
+    solver = circle._solver
+    params = circle._params
+    w0 = initial_guess(circle.nlp, params)
+    lin = solver.lin.evaluate(w0, params, np.zeros((circle.nlp.n_intervals, solver.lin.n_o)))
+    # the lap time's Hessian in (n, v) alone is indefinite on a curve: every block is
+    smallest = np.linalg.eigvalsh(lin.H_exact)[:, 0]
+    assert np.all(smallest < -1e-4)
+    sol = circle.solve()
+    _assert_steady(circle, sol, steady_laps)
+    ipopt = IpoptSolver(circle.nlp, compiled=False).solve(params, w0)
+    assert ipopt.status == "optimal"
+    assert circle.nlp.lap_time(ipopt.w, params) == pytest.approx(sol.lap_time_s, rel=1e-6)
+
+
+def test_sqp_starts_from_an_infeasible_linearisation(circle, steady_laps) -> None:
+    records: list[dict] = []
+    planner = Planner(
+        circle.track,
+        "devbot",
+        1.0,
+        solver="sqp",
+        fallback=False,
+        solver_options={"radius_init": 0.01, "callback": records.append},
+    )
+    sol = planner.solve()
+    # in a box of 0.01 the first linearisations cannot meet every row
+    assert records[0]["elastic"] > 0
+    assert records[-1]["elastic"] == 0
+    _assert_steady(planner, sol, steady_laps)
+
+
+def test_no_grip_across_the_width_is_infeasible_for_both_solvers(circle) -> None:
+    spot = CirclePatch(x_m=RADIUS_M, y_m=0.0, radius_m=15.0, mu=0.0)  # 8 m wide track
+    gripless = FrictionMap.constant(1.0).patched((spot,))
+    for solver in ("sqp", "ipopt"):
+        sol = Planner(circle.track, "devbot", gripless, solver=solver).solve()
+        assert sol.status == "infeasible" and sol.iterations == 0
+        assert "no friction across the whole width" in sol.summary()["reason"]
+        assert "fallback_from" not in sol.stats
+    # a mu = 0 spot the car can drive around is not refused
+    edge = CirclePatch(x_m=RADIUS_M + 3.5, y_m=0.0, radius_m=2.0, mu=0.0)
+    params, _ = circle.nlp.fit_friction(circle.track, FrictionMap.constant(1.0).patched((edge,)))
+    assert circle.nlp.no_grip(params) == []
+
+
+class _FailingBackend(QPBackend):
+    name = "failing"
+
+    def solve(self, qp, z0=None, y0=None) -> QPResult:
+        zeros = np.zeros(qp.P.shape[0])
+        return QPResult("max_iterations", zeros, np.zeros(qp.A.shape[0]), zeros, 1, 0.0)
+
+
+def test_a_failing_qp_back_end_is_failed_not_infeasible(circle) -> None:
+    solver = SQPSolver(circle.nlp, SQPOptions(max_iter=60))
+    solver.backend = _FailingBackend()
+    w0 = initial_guess(circle.nlp, circle._params)
+    res = solver.solve(circle._params, w0)
+    # the elastic QP is always feasible: a back end that never solves it says
+    # nothing about the NLP
+    assert res.status == "failed"
+    assert all(h["note"] == "qp-max_iterations" for h in res.history)
