@@ -107,9 +107,10 @@ def test_objective_step_rule(setup) -> None:
 
 
 def test_per_row_penalty_weights_reach_the_same_replan(setup) -> None:
-    """With one l1 weight per kind of row the replan converges to the same lap."""
+    """With one l1 weight per kind of row (the default) the replan converges to the
+    same lap as with one weight for all rows."""
     nlp, _, _, ref0, params1, _ = setup
-    common = _sqp(nlp, max_iter=40).solve(params1, ref0.w, ref0.lam_g)
+    common = _sqp(nlp, max_iter=40, penalty_per_row=False).solve(params1, ref0.w, ref0.lam_g)
     per_row = _sqp(nlp, max_iter=40, penalty_per_row=True).solve(params1, ref0.w, ref0.lam_g)
     assert common.status == per_row.status == "optimal"
     assert nlp.lap_time(per_row.w, params1) == pytest.approx(

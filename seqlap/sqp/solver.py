@@ -86,11 +86,15 @@ class SQPOptions:
             4x what the multipliers need.
         penalty_per_row: one l1 weight per kind of row (per row of the stage, the same
             on every interval) instead of one for all rows; see :meth:`SQPSolver._penalty`.
-            Off by default: measured against one weight, cold solves took 26 instead
-            of 35 iterations (example, ds 10 m) but 86 instead of 73 (Berlin), the
-            rain-onset replan 8 instead of 7, wet apex 6 either way; cold
-            handling_track and Catalunya still ended at 150 iterations, with laps
-            closer to IPOPT's (+0.036 and +0.046 s against +0.128 and +0.090 s).
+            On by default: the replans that restore feasibility after a large
+            friction drop converge far sooner (Berlin oil spot from the cold plan:
+            34 iterations and 26 s against 147 and 154 s; its 500 m window
+            ``optimal`` in 62 against ``max_iterations`` at 150).  Of the 50 random
+            updates of ``benchmarks/random_updates.py``, 41 took as many iterations,
+            4 fewer (55 -> 17 the most) and 5 more (52 -> 67 the most); wet apex /
+            rain onset took 6 / 8 against 6 / 7.  Cold solves are mixed: example 26
+            against 35, Budapest 45 against 102, Berlin 86 against 73, Austin 126
+            against 105.
         max_violation_f_step: largest row violation (NLP units; or the current
             one, if larger) at which a step that the merit rejects is still taken
             for its objective decrease (a filter-like rule against the trust
@@ -122,7 +126,7 @@ class SQPOptions:
     rho: float = 100.0
     soc_max: int = 2
     penalty_decrease: bool = True
-    penalty_per_row: bool = False
+    penalty_per_row: bool = True
     active_set: bool = True
     max_violation_f_step: float = 1e-3
     qp_settings: dict[str, Any] = field(default_factory=dict)
