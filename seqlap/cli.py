@@ -293,7 +293,13 @@ def _finish(summary: dict[str, Any], args: argparse.Namespace, statuses: list[st
     write_summary(summary, args.summary)
     bad = [s for s in statuses if s not in ("optimal", "acceptable")]
     if bad:
-        print(f"seqlap {args.command}: solver status {bad[0]}: no optimal plan", file=sys.stderr)
+        parts = [summary, *(v for v in summary.values() if isinstance(v, dict))]
+        reason = next((p["reason"] for p in parts if p.get("reason")), None)
+        why = f" ({reason})" if reason else ""
+        print(
+            f"seqlap {args.command}: solver status {bad[0]}: no optimal plan{why}",
+            file=sys.stderr,
+        )
         return 1
     return 0
 

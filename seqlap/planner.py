@@ -346,10 +346,11 @@ class Planner:
             return None
         more = "; ..." if len(no_grip) > 3 else ""
         reason = (
-            f"infeasible: no friction across the whole width at {len(no_grip)} grid "
-            f"point(s) ({'; '.join(no_grip[:3])}{more}); a wheel there can transmit no force"
+            f"no friction across the whole width at {len(no_grip)} grid point(s) "
+            f"({'; '.join(no_grip[:3])}{more}): a wheel there can transmit no force, "
+            "so no solver was run"
         )
-        log.warning("%s", reason)
+        log.info("infeasible: %s", reason)
         stats = {"reason": reason, "fit_time_s": fit_time_s}
         stats["total_time_s"] = time.perf_counter() - t_start
         lam_g = np.zeros(self.nlp.n_g) if lam is None else lam

@@ -148,3 +148,24 @@ def test_plan_defaults_to_the_sqp_with_piqp(tmp_path) -> None:
     assert summary["solver"] == "sqp" and summary["qp"] == "piqp"
     assert summary["fallback_from"] is None
     assert summary["max_violation"] <= 1e-6
+
+
+def test_no_grip_across_the_width_exits_1_with_the_reason(tmp_path, capsys) -> None:
+    radius, half_width = 40.0, 4.0
+    theta = np.linspace(0.0, 2.0 * np.pi, 400, endpoint=False)
+    track = tmp_path / "circle.csv"
+    rows = [f"{radius * np.cos(t)},{radius * np.sin(t)},{half_width},{half_width}" for t in theta]
+    track.write_text("# x_m,y_m,w_tr_right_m,w_tr_left_m\n" + "\n".join(rows) + "\n")
+    xs, ys = np.meshgrid(np.linspace(-60, 60, 61), np.linspace(-60, 60, 61))
+    mu = np.where(np.hypot(xs - radius, ys) < 15.0, 0.0, 1.0)  # across the 8 m width
+    friction = tmp_path / "mu.csv"
+    cells = [f"{x},{y},{m}" for x, y, m in zip(xs.ravel(), ys.ravel(), mu.ravel(), strict=True)]
+    friction.write_text("# x_m,y_m,mu\n" + "\n".join(cells) + "\n")
+    summary = tmp_path / "summary.json"
+    argv = ["plan", str(track), "--friction", str(friction), "--ds", "5", "--quiet"]
+    rc = main([*argv, "--summary", str(summary)])
+    assert rc == 1
+    out = json.loads(summary.read_text())
+    assert out["status"] == "infeasible" and out["iterations"] == 0
+    assert out["reason"].startswith("no friction across the whole width")
+    assert "no friction across the whole width" in capsys.readouterr().err
