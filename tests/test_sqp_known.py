@@ -194,3 +194,17 @@ def test_a_failing_qp_back_end_is_failed_not_infeasible(circle) -> None:
     # nothing about the NLP
     assert res.status == "failed"
     assert all(h["note"] == "qp-max_iterations" for h in res.history)
+
+
+def test_a_collapsed_trust_region_is_infeasible_only_if_the_step_vanished(circle) -> None:
+    solver = circle._solver
+    opt = solver.options
+    kkt = {"primal": 1.0, "dual": 1.0, "compl": 1.0}
+    tiny = 0.1 * opt.radius_min
+    assert solver._final_status(kkt, tiny, False, 0.0) == "infeasible"
+    # the trial points kept the (unbounded) local Newton step: no evidence
+    assert solver._final_status(kkt, tiny, False, 0.5) == "failed"
+    assert solver._final_status(kkt, tiny, True, 0.0) == "failed"  # the QP failed
+    near = {"primal": 1e-7, "dual": 1e-5, "compl": 1e-5}
+    assert solver._final_status(near, tiny, True, 0.5) == "acceptable"
+    assert solver._final_status(kkt, 1.0, False, 0.0) == "max_iterations"

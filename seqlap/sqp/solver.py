@@ -53,6 +53,9 @@ QP_DEFAULTS: dict[str, dict[str, Any]] = {
 #: A linearised row violated by more than this (scaled units) at the QP's step counts
 #: as elastic in the iteration log.
 ELASTIC_TOL = 1e-8
+#: A local step (scaled units) below this lets a collapsed trust region count as
+#: evidence of infeasibility (see :meth:`SQPSolver._final_status`).
+LOCAL_STEP_NEGLIGIBLE = 1e-6
 
 
 @dataclass(frozen=True)
@@ -468,7 +471,8 @@ class SQPSolver:
         else:  # pragma: no cover - loop always breaks
             pass
         if status != "optimal":
-            status = self._final_status(kkt, radius, qp_failed)
+            local_step = float(np.max(np.abs(lin.e), initial=0.0)) if lin is not None else 0.0
+            status = self._final_status(kkt, radius, qp_failed, local_step)
         lam_g = np.zeros((n, ngs))
         if lin is not None:
             lam_g[:, lin_.loc_r] = lin.lam_local
@@ -549,13 +553,24 @@ class SQPSolver:
         viol_t = float(np.max(self._violation(g_t), initial=0.0))
         return viol_t <= max(opt.max_violation_f_step, kkt["primal"])
 
-    def _final_status(self, kkt: dict[str, float], radius: float, qp_failed: bool) -> str:
+    def _final_status(
+        self, kkt: dict[str, float], radius: float, qp_failed: bool, local_step: float
+    ) -> str:
         """Status of a solve that did not reach ``optimal``: ``acceptable`` within the
         looser tolerances; ``failed`` when the QP back end kept failing until the
         trust region collapsed (that says nothing about the NLP: the elastic QP is
         always feasible); ``infeasible`` when the merit could not be reduced any more
         at a point that violates the rows (a minimiser of the l1 merit that is not
-        feasible); else ``max_iterations``."""
+        feasible); else ``max_iterations``.
+
+        ``local_step`` is the largest entry of the condensed local step (the Newton
+        step on the collocation and load-transfer rows), which the trust region does
+        not bound.  When it is not negligible the trial points did not approach the
+        iterate as the radius collapsed, so the collapse is a failure of the step,
+        not evidence of infeasibility: ``failed`` (measured: the cold example at
+        ds = 20 m, collocation rows violated by 4.7, every trial point 4.6e4 above
+        the merit down to a radius of 2e-9).
+        """
         opt = self.options
         if (
             kkt["primal"] <= opt.acceptable_primal
@@ -566,7 +581,9 @@ class SQPSolver:
         if qp_failed:
             return "failed"
         if radius < opt.radius_min:
-            return "infeasible" if kkt["primal"] > opt.acceptable_primal else "failed"
+            if kkt["primal"] > opt.acceptable_primal and local_step <= LOCAL_STEP_NEGLIGIBLE:
+                return "infeasible"
+            return "failed"
         return "max_iterations"
 
     def _step(self, w: np.ndarray, dm: np.ndarray, lin, de: np.ndarray | None = None) -> np.ndarray:
