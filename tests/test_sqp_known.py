@@ -208,3 +208,23 @@ def test_a_collapsed_trust_region_is_infeasible_only_if_the_step_vanished(circle
     near = {"primal": 1e-7, "dual": 1e-5, "compl": 1e-5}
     assert solver._final_status(near, tiny, True, 0.5) == "acceptable"
     assert solver._final_status(kkt, 1.0, False, 0.0) == "max_iterations"
+
+
+def test_the_local_step_is_damped_to_the_trust_region() -> None:
+    # the cold example at ds = 20 m: the collocation rows' Newton step overshoots
+    # from the initial guess (measured: every trial point above the merit down to a
+    # radius of 2e-9 when it is not damped)
+    track = Track.example(ds_m=20.0)
+    damped = Planner(track, "devbot", 1.0, fallback=False).solve()
+    assert damped.status == "optimal"
+    assert damped.max_violation <= 1e-6
+    records: list[dict] = []
+    undamped = Planner(
+        track,
+        "devbot",
+        1.0,
+        fallback=False,
+        solver_options={"damp_local_step": False, "callback": records.append},
+    ).solve()
+    assert undamped.status == "failed"
+    assert max(r["local_step"] for r in records) > 1.0

@@ -86,6 +86,7 @@ class Linearisation:
         J_o: (N, n_o, na) reduced Jacobian of the other rows w.r.t. a_k.
         g_o: (N, n_o) other rows plus the first-order effect of the local correction.
         e, E: (N, nl), (N, nl, na): local step dl_k = e_k + E_k da_k.
+        q_e: (N, na) the part of ``q`` (and ``q_exact``) linear in ``e``.
         lam_local: (N, nl) multipliers of the local rows (from stationarity).
         n_negative: negative eigenvalues of the reduced blocks (``clip``), or -1 when
             ``augmented`` fell back to clipping.
@@ -117,6 +118,7 @@ class Linearisation:
     H_exact: np.ndarray | None = None
     q_exact: np.ndarray | None = None
     aug: tuple | None = None
+    q_e: np.ndarray | None = None
     J_cc: np.ndarray | None = None
     J_oc: np.ndarray | None = None
 
@@ -247,9 +249,10 @@ class Linearizer:
         Hred = Haa + HalE + HalE.transpose(0, 2, 1) + E.transpose(0, 2, 1) @ Hll @ E
         Hred = 0.5 * (Hred + Hred.transpose(0, 2, 1))
         q = gdt[:, av] + np.einsum("kl,kla->ka", gdt[:, lv], E)
-        q += np.einsum("kal,kl->ka", Hal, e) + np.einsum(
+        q_e = np.einsum("kal,kl->ka", Hal, e) + np.einsum(
             "kla,kl->ka", E, np.einsum("klm,km->kl", Hll, e)
         )
+        q = q + q_e
         J_o = Joa + Joc @ E
         g_o = g[:, orr] + np.einsum("kol,kl->ko", Joc, e)
         C = None
@@ -282,6 +285,7 @@ class Linearizer:
             rho=rho_used,
             H_exact=H_exact if C is not None else None,
             q_exact=q_exact if C is not None else None,
+            q_e=q_e,
             aug=aug if C is not None else None,
             J_cc=Jcc,
             J_oc=Joc,
@@ -356,14 +360,18 @@ class Linearizer:
         r = g_t[:, self.loc_r] - self.nlp.lbg[: self.nlp.n_g_stage][self.loc_r]
         return -np.linalg.solve(lin.J_cc, r[:, :, None])[:, :, 0]
 
-    def augmented_gradient(self, lin: Linearisation, g_o: np.ndarray) -> np.ndarray:
+    def augmented_gradient(
+        self, lin: Linearisation, g_o: np.ndarray, q_exact: np.ndarray | None = None
+    ) -> np.ndarray:
         """(N, na) linear term of ``lin``'s augmented model for other-row values
         ``g_o`` (N, n_o), e.g. a second-order correction's: the augmentation then
-        vanishes on that QP's linearised active set."""
+        vanishes on that QP's linearised active set.  ``q_exact`` replaces the
+        exact model's gradient (a damped local step's)."""
         act, Jk, Jn, bound = lin.aug
         r = np.where(act, g_o - np.where(np.isfinite(bound), bound, 0.0), 0.0)
         s_q = np.einsum("koa,ko->ka", Jk, r) + np.roll(np.einsum("koa,ko->ka", Jn, r), 1, axis=0)
-        return lin.q_exact + lin.rho * s_q
+        base = lin.q_exact if q_exact is None else q_exact
+        return base + lin.rho * s_q
 
     def _positive_definite(self, Hd: np.ndarray, C: np.ndarray) -> bool:
         """Whether blockdiag(Hd) + coupling C (k, k+1) + Q_aa is positive definite:
