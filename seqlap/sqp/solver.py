@@ -56,6 +56,9 @@ ELASTIC_TOL = 1e-8
 #: A local step (scaled units) below this lets a collapsed trust region count as
 #: evidence of infeasibility (see :meth:`SQPSolver._final_status`).
 LOCAL_STEP_NEGLIGIBLE = 1e-6
+#: Times the l1 weight is raised tenfold (and the radius reset) when the trust region
+#: collapses at an infeasible point, before the solve ends there.
+PENALTY_BOOSTS = 3
 
 
 @dataclass(frozen=True)
@@ -89,8 +92,9 @@ class SQPOptions:
             4x what the multipliers need.
         penalty_per_row: one l1 weight per kind of row (per row of the stage, the same
             on every interval) instead of one for all rows; see :meth:`SQPSolver._penalty`.
-            On by default: the replans that restore feasibility after a large
-            friction drop converge far sooner (Berlin oil spot from the cold plan:
+            On by default.  Measured before ``damp_local_step`` existed: the
+            replans that restore feasibility after a large friction drop converge
+            far sooner (Berlin oil spot from the cold plan:
             34 iterations and 26 s against 147 and 154 s; its 500 m window
             ``optimal`` in 62 against ``max_iterations`` at 150).  Of the 50 random
             updates of ``benchmarks/random_updates.py``, 41 took as many iterations,
@@ -346,6 +350,7 @@ class SQPSolver:
         it = 0
         need_lin = True
         qp_failed = False
+        boosts, nu_floor = 0, 0.0  # l1 weight raised where the merit stalled infeasible
         for it in range(opt.max_iter + 1):
             if need_lin:
                 lin = lin_.evaluate(w, P, lam_o)
@@ -363,7 +368,7 @@ class SQPSolver:
             if it == opt.max_iter:
                 break
             # ---- QP
-            nu_rows = self._penalty(nu_rows, lam_o, lin.lam_local)
+            nu_rows = np.maximum(self._penalty(nu_rows, lam_o, lin.lam_local), nu_floor)
             nu_o = nu_rows[lin_.oth_r]
             wa = w[self.a_idx]
             lb = np.maximum(nlp.lbw[self.a_idx] - wa, -radius)
@@ -482,6 +487,14 @@ class SQPSolver:
                 radius = 0.25 * max(step_inf, opt.radius_min)
                 need_lin = False
                 if radius < opt.radius_min or step_inf < 1e-14:
+                    if boosts < PENALTY_BOOSTS and kkt["primal"] > opt.acceptable_primal:
+                        # an infeasible point where the merit cannot fall: a minimiser
+                        # of f + nu*violation for this nu, not yet evidence that the
+                        # rows cannot be met; weigh the violation more and go on
+                        boosts += 1
+                        nu_floor = min(10.0 * float(nu_rows.max()), opt.penalty_max)
+                        radius = opt.radius_init
+                        continue
                     break
         else:  # pragma: no cover - loop always breaks
             pass
