@@ -89,9 +89,9 @@ def _steady_state(
     return float(res["f"]) * planner.track.length_m, np.asarray(res["x"]).ravel() * scale
 
 
-def _point(planner: Planner, sol) -> np.ndarray:
-    """(x, u) of a solution's first grid point, physical units."""
-    parts = planner.nlp.unpack(sol.w)
+def _point(planner: Planner, w: np.ndarray) -> np.ndarray:
+    """(x, u) of the first grid point of the scaled variables ``w``, physical units."""
+    parts = planner.nlp.unpack(w)
     return np.concatenate([parts["x"][0], parts["u"][0]])
 
 
@@ -109,18 +109,21 @@ def steady_laps(circle) -> list[float]:
     return sorted(laps)
 
 
-def _assert_steady(planner: Planner, sol, steady_laps: list[float]) -> None:
-    """The solution is a steady state on the inside edge, a local optimum of the
+def _assert_steady(planner: Planner, w: np.ndarray, steady_laps: list[float]) -> None:
+    """``w`` is a steady state on the inside edge, a local optimum of the
     independent steady-state NLP (started there, IPOPT stays put), and no slower
     than the steady states IPOPT finds from the grid of starts."""
-    assert sol.status == "optimal"
-    assert np.ptp(sol.v_mps) <= 1e-6 * np.mean(sol.v_mps)
-    assert np.all(np.abs(sol.n_m - planner.nlp.n_hi_m) <= 1e-6)  # left = inside
-    point = _point(planner, sol)
+    nlp = planner.nlp
+    parts = nlp.unpack(w)
+    v, n_m = parts["x"][:, 2], parts["x"][:, 0]
+    assert np.ptp(v) <= 1e-6 * np.mean(v)
+    assert np.all(np.abs(n_m - nlp.n_hi_m) <= 1e-6)  # left = inside
+    lap_w = nlp.lap_time(w, planner._params)
+    point = _point(planner, w)
     lap, xu = _steady_state(planner, point, warm=True)
     assert np.max(np.abs(xu[:5] - point[:5]) / np.maximum(1.0, np.abs(point[:5]))) <= 1e-6
-    assert sol.lap_time_s == pytest.approx(lap, rel=1e-6)
-    assert sol.lap_time_s <= steady_laps[0] * (1.0 + 1e-6)
+    assert lap_w == pytest.approx(lap, rel=1e-6)
+    assert lap_w <= steady_laps[0] * (1.0 + 1e-6)
 
 
 def test_a_circle_is_kept_exact_without_smoothing() -> None:
@@ -140,27 +143,27 @@ def test_sqp_reaches_the_steady_state_from_an_indefinite_start(circle, steady_la
     smallest = np.linalg.eigvalsh(lin.H_exact)[:, 0]
     assert np.all(smallest < -1e-4)
     sol = circle.solve()
-    _assert_steady(circle, sol, steady_laps)
+    assert sol.status == "optimal"
+    _assert_steady(circle, sol.w, steady_laps)
     ipopt = IpoptSolver(circle.nlp, compiled=False).solve(params, w0)
     assert ipopt.status == "optimal"
     assert circle.nlp.lap_time(ipopt.w, params) == pytest.approx(sol.lap_time_s, rel=1e-6)
 
 
 def test_sqp_starts_from_an_infeasible_linearisation(circle, steady_laps) -> None:
+    nlp, params = circle.nlp, circle._params
+    start = nlp.blocks(initial_guess(nlp, params)).copy()
+    v_cols = [2, *range(nlp.nx + nlp.nu + 2, nlp.n_blk, nlp.nx)]  # v at s_k and inside
+    start[:, v_cols] *= 1.6  # far too fast for the circle
     records: list[dict] = []
-    planner = Planner(
-        circle.track,
-        "devbot",
-        1.0,
-        solver="sqp",
-        fallback=False,
-        solver_options={"radius_init": 0.01, "callback": records.append},
-    )
-    sol = planner.solve()
+    options = SQPOptions(radius_init=0.01, callback=records.append)
+    res = SQPSolver(nlp, options).solve(params, start.ravel())
     # in a box of 0.01 the first linearisations cannot meet every row
-    assert records[0]["elastic"] > 0
+    assert records[0]["elastic"] > 0 and records[1]["elastic"] > 0
     assert records[-1]["elastic"] == 0
-    _assert_steady(planner, sol, steady_laps)
+    assert res.status == "optimal"
+    assert max(nlp.violation(res.w, params)) <= 1e-6
+    _assert_steady(circle, res.w, steady_laps)
 
 
 def test_no_grip_across_the_width_is_infeasible_for_both_solvers(circle) -> None:
@@ -227,4 +230,4 @@ def test_the_local_step_is_damped_to_the_trust_region() -> None:
         solver_options={"damp_local_step": False, "callback": records.append},
     ).solve()
     assert undamped.status == "failed"
-    assert max(r["local_step"] for r in records) > 1.0
+    assert max(r.get("local_step", 0.0) for r in records) > 1.0
