@@ -351,6 +351,7 @@ class SQPSolver:
         need_lin = True
         qp_failed = False
         boosts, nu_floor = 0, 0.0  # l1 weight raised where the merit stalled infeasible
+        local_step = 0.0  # max |e| of the condensed local step (not bounded by the radius)
         for it in range(opt.max_iter + 1):
             if need_lin:
                 lin = lin_.evaluate(w, P, lam_o)
@@ -358,6 +359,8 @@ class SQPSolver:
                 timings["condense"] += lin.timings["local"] + lin.timings["condense"]
                 kkt = self._kkt(lin, w, lam_o)
                 self._last_rho = lin.rho
+                viol0 = self._violation(lin.g)  # (N, n_gs) at the iterate
+                local_step = float(np.max(np.abs(lin.e), initial=0.0))
             if (
                 kkt["primal"] <= opt.tol_primal
                 and kkt["dual"] <= opt.tol_dual
@@ -373,7 +376,9 @@ class SQPSolver:
             wa = w[self.a_idx]
             lb = np.maximum(nlp.lbw[self.a_idx] - wa, -radius)
             ub = np.minimum(nlp.ubw[self.a_idx] - wa, radius)
-            g_o, q_lin, q_exact, de0, local_rest = self._local_share(lin, radius, nu_rows)
+            g_o, q_lin, q_exact, de0, local_rest = self._local_share(
+                lin, radius, nu_rows, viol0, local_step
+            )
             q = q_lin.ravel() + (self.Q_aa @ wa)
             qp = self.structure.build(lin.H, q, lin.J_o, g_o, lb, ub, nu_o, lin.C)
             res = self.backend.solve(qp, z_warm, y_warm)
@@ -395,7 +400,7 @@ class SQPSolver:
             dm = d.reshape(n, na)
             quad = float(q @ d + 0.5 * d @ sym_matvec(qp.P, res.z)[: self.structure.n_d])
             # weighted violations: sum over rows of their l1 weight times the violation
-            pen0 = float(np.sum(self._violation(lin.g) @ nu_rows))
+            pen0 = float(np.sum(viol0 @ nu_rows))
             r_lin = qp.A[:, : self.structure.n_d] @ d
             viol_lin_rows = np.maximum(qp.l - r_lin, 0.0) + np.maximum(r_lin - qp.u, 0.0)
             pen_lin = float(np.sum(viol_lin_rows.reshape(n, -1) @ nu_o)) + local_rest
@@ -466,8 +471,7 @@ class SQPSolver:
             record["pred"], record["ared"] = pred, ared
             # rows the QP left violated (elastic): the linearisation is infeasible there
             record["elastic"] = int(np.count_nonzero(viol_lin_rows > ELASTIC_TOL))
-            # the condensed local step, which the radius does not bound
-            record["local_step"] = float(np.max(np.abs(lin.e), initial=0.0))
+            record["local_step"] = local_step
             record["accepted"] = bool(accepted)
             history.append(record)
             self._emit(record)
@@ -499,7 +503,6 @@ class SQPSolver:
         else:  # pragma: no cover - loop always breaks
             pass
         if status != "optimal":
-            local_step = float(np.max(np.abs(lin.e), initial=0.0)) if lin is not None else 0.0
             status = self._final_status(kkt, radius, qp_failed, local_step)
         lam_g = np.zeros((n, ngs))
         if lin is not None:
@@ -519,7 +522,9 @@ class SQPSolver:
             qp_layer={k: v - layer0[k] for k, v in getattr(self.backend, "stats", {}).items()},
         )
 
-    def _local_share(self, lin, radius: float, nu_rows: np.ndarray):
+    def _local_share(
+        self, lin, radius: float, nu_rows: np.ndarray, viol0: np.ndarray, e_max: float
+    ):
         """The QP's data for a local step damped to the trust region.
 
         The condensed local step e (the Newton step on the collocation and
@@ -527,12 +532,12 @@ class SQPSolver:
         ``damp_local_step`` it is scaled by a = min(1, radius / max|e|), and the
         model follows: the other rows' values g_o and the gradient (its part
         linear in e) take a*e, and the local rows keep (1 - a) of their violation,
-        which the predicted reduction counts.  Returns (g_o, q, q_exact, de0,
+        which the predicted reduction counts.  ``viol0`` (N, n_gs) are the rows'
+        violations at the iterate, ``e_max`` = max|e|.  Returns (g_o, q, q_exact, de0,
         local_rest): de0 the change of the local step (None when a = 1) and
         local_rest the l1-weighted violation the local rows keep.
         """
         q_exact = lin.q_exact if lin.q_exact is not None else lin.q
-        e_max = float(np.max(np.abs(lin.e), initial=0.0))
         if not self.options.damp_local_step or e_max <= radius:
             return lin.g_o, lin.q, q_exact, None, 0.0
         cut = 1.0 - radius / e_max  # the share of e left out
@@ -540,7 +545,7 @@ class SQPSolver:
         q_exact = q_exact - cut * lin.q_e
         q = self.lin.augmented_gradient(lin, g_o, q_exact) if lin.aug is not None else q_exact
         loc = self.lin.loc_r
-        rest = cut * float(np.sum(self._violation(lin.g)[:, loc] @ nu_rows[loc]))
+        rest = cut * float(np.sum(viol0[:, loc] @ nu_rows[loc]))
         return g_o, q, q_exact, -cut * lin.e, rest
 
     def _penalty(self, nu: np.ndarray, lam_o: np.ndarray, lam_local: np.ndarray) -> np.ndarray:
