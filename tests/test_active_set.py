@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from seqlap.sqp.active_set import ActiveSetQP
+from seqlap.sqp.active_set import ActiveSetQP, _best_changes
 from seqlap.sqp.backends import make_backend
 from seqlap.sqp.qp import QPStructure, sym_matvec
 
@@ -91,3 +91,20 @@ def test_wrong_guess_falls_back_to_the_back_end() -> None:
     assert abs(_objective(qp2, res.z) - _objective(qp2, ref.z)) < 1e-6 * max(
         1.0, abs(_objective(qp2, ref.z))
     )
+
+
+def test_best_changes_keeps_one_change_per_block() -> None:
+    # 2 blocks of 3 rows and 2 variables; block 0 proposes a row and a bound change,
+    # block 1 two row changes
+    rows = np.zeros(6, dtype=int)
+    bounds = np.zeros(4, dtype=int)
+    new_rows = np.array([1, 0, 0, 2, 0, 1])
+    new_bounds = np.array([0, 2, 0, 0])
+    row_score = np.array([0.5, 9.0, 0.0, 0.1, 0.0, 0.3])  # 9.0: unchanged row, ignored
+    bound_score = np.array([0.0, 0.7, 0.0, 0.0])
+    r, b = _best_changes(rows, bounds, new_rows, new_bounds, row_score, bound_score, 2)
+    np.testing.assert_array_equal(r, [0, 0, 0, 0, 0, 1])  # block 1: row 5 (0.3 > 0.1)
+    np.testing.assert_array_equal(b, [0, 2, 0, 0])  # block 0: the bound (0.7 > 0.5)
+    r, b = _best_changes(rows, bounds, new_rows, new_bounds, row_score, bound_score, 1)
+    np.testing.assert_array_equal(r, rows)  # one change in all: the bound
+    np.testing.assert_array_equal(b, [0, 2, 0, 0])

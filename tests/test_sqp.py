@@ -11,6 +11,7 @@ from seqlap.collocation import build_nlp
 from seqlap.friction import CirclePatch, FrictionBasis, FrictionMap, fit_wheel_friction
 from seqlap.guess import initial_guess
 from seqlap.model import build_model
+from seqlap.sqp.active_set import ActiveSetQP
 from seqlap.sqp.solver import SQPOptions, SQPSolver
 from seqlap.track import Track
 from seqlap.vehicle import load_vehicle
@@ -135,3 +136,31 @@ def test_penalty_weights_follow_each_kind_of_row(setup) -> None:
         # per row, the others come down towards their own need (2*0 + 1 < 10/4:
         # halved); with one weight they all keep what the largest multiplier needs
         np.testing.assert_array_equal(others, 5.0 if per_row else 10.0)
+
+
+def test_careful_active_set_rounds_save_back_end_calls(setup) -> None:
+    """A replan whose active-set rounds diverge when a round's changes are all applied
+    at once: going back a round and applying one change per interval verifies the
+    QPs without the back end more often, and the iterates do not change (every QP
+    solution returned is exact on its active set)."""
+    nlp, _, _, ref0, _, _ = setup
+    track = Track.example(ds_m=DS_M)
+    veh = load_vehicle("devbot")
+    k = 6
+    patch = CirclePatch(x_m=float(track.x_m[k]), y_m=float(track.y_m[k]), radius_m=25.0, mu=0.6)
+    fit = fit_wheel_friction(
+        track, veh, FrictionMap.constant(1.0).patched((patch,)), FrictionBasis(),
+        n_lo_m=nlp.n_lo_m, n_hi_m=nlp.n_hi_m,
+    )  # fmt: skip
+    params = nlp.parameters(fit)
+    runs = {}
+    for careful in (True, False):
+        solver = SQPSolver(nlp, SQPOptions(qp="piqp"))
+        solver.backend = ActiveSetQP(solver.backend.inner, careful=careful)
+        runs[careful] = solver.solve(params, ref0.w, ref0.lam_g)
+    on, off = runs[True], runs[False]
+    assert on.status == off.status == "optimal"
+    assert on.iterations == off.iterations
+    assert on.objective == pytest.approx(off.objective, rel=1e-9)
+    assert on.qp_layer["careful"] >= 1 and off.qp_layer["careful"] == 0
+    assert on.qp_layer["inner"] < off.qp_layer["inner"]

@@ -70,9 +70,12 @@ class ActiveSetQP(QPBackend):
             ever (measured on a Berlin window).
         delta: regularisation of the multiplier block for the factorisation; the
             solution is refined against the unregularised system.
+        careful: when the rounds diverge, go back a round and apply at most one
+            change per interval (see :meth:`_rounds`) before falling back.
 
     ``stats`` counts QPs solved by the warm active set, by later rounds, by the
-    inner back end, and polished inner solutions.
+    inner back end, and polished inner solutions; ``careful`` counts the rounds'
+    retreats to one change per interval (see :meth:`_rounds`).
     """
 
     def __init__(
@@ -82,16 +85,18 @@ class ActiveSetQP(QPBackend):
         tol_primal: float = 1e-9,
         tol_dual: float = 1e-7,
         delta: float = 1e-10,
+        careful: bool = True,
     ):
         self.inner = inner
         self.name = f"{inner.name}+active-set"
         self.max_rounds = int(max_rounds)
         self.tol_primal, self.tol_dual = float(tol_primal), float(tol_dual)
         self.delta = float(delta)
+        self.careful = bool(careful)
         self._layout: _KKTLayout | None = None
         self._rows: np.ndarray | None = None
         self._bounds: np.ndarray | None = None
-        self.stats = {"warm": 0, "rounds": 0, "inner": 0, "polished": 0}
+        self.stats = {"warm": 0, "rounds": 0, "inner": 0, "polished": 0, "careful": 0}
 
     def forget(self) -> None:
         """Drop the remembered active set (the next QP starts from the inner solver)."""
@@ -150,10 +155,21 @@ class ActiveSetQP(QPBackend):
 
     def _rounds(self, qp: QP, rows: np.ndarray, bounds: np.ndarray):
         """Primal-dual active-set rounds from (rows, bounds); (d, y, yb, rows, bounds,
-        n_solves) when a guess verifies, else (None, ..., n_solves)."""
+        n_solves) when a guess verifies, else (None, ..., n_solves).
+
+        When the changes of a round, all applied at once, make the next round's
+        changes grow (the working set nearly dependent), the rounds go back one round
+        and apply at most one change per interval from then on (``qp.blocks``),
+        before they give up.  Measured on the Berlin wet-apex replan: five changes in
+        one interval (both force bounds, a Kamm row and two rate rows) turned 10
+        changes into 407, then 2,369, with multipliers of 4e10; one change per
+        interval verified in three rounds, where the inner back end took 0.34 s.
+        """
         lay = self._layout
         n_changed = np.inf
         seen: set[bytes] = set()
+        careful = False
+        last = None  # the round before: (rows, bounds, proposed rows, bounds, scores, changes)
         for k in range(self.max_rounds):
             sol = lay.solve(qp, rows, bounds, self.delta)
             if sol is None:
@@ -169,29 +185,72 @@ class ActiveSetQP(QPBackend):
                 return d, y, yb, rows, bounds, k + 1
             changed = int(np.sum(new_rows != rows) + np.sum(new_bounds != bounds))
             if changed > max(2 * n_changed, 20):
-                break  # the rounds diverge (measured: 35, 176, 1650, ... changes)
+                # the rounds diverge (measured: 35, 176, 1650, ... changes)
+                if careful or not self.careful or last is None or qp.blocks <= 0:
+                    break
+                careful = True
+                self.stats["careful"] += 1
+                rows, bounds, new_rows, new_bounds, row_score, bound_score, changed = last
+            proposal = (rows, bounds, new_rows, new_bounds, row_score, bound_score, changed)
+            if careful:
+                new_rows, new_bounds = _best_changes(*proposal[:-1], qp.blocks)
             if new_rows.tobytes() + new_bounds.tobytes() in seen:
                 # a cycle (measured on a window's pinned entry: two rows and a bound
                 # flipping together): make only the most violated change
-                new_rows, new_bounds = _one_change(
-                    rows, bounds, new_rows, new_bounds, row_score, bound_score
-                )
+                new_rows, new_bounds = _best_changes(*proposal[:-1], 1)
+            last = proposal
             n_changed = changed
             rows, bounds = new_rows, new_bounds
         return None, None, None, None, None, k + 1
 
 
-def _one_change(rows, bounds, new_rows, new_bounds, row_score, bound_score):
-    """(rows, bounds) with only the change of the largest score applied."""
-    rs = np.where(new_rows != rows, row_score, -np.inf)
-    bs = np.where(new_bounds != bounds, bound_score, -np.inf)
+def _best_changes(rows, bounds, new_rows, new_bounds, row_score, bound_score, n_blocks: int):
+    """(rows, bounds) with only the change of the largest score in each of
+    ``n_blocks`` equal blocks of rows and variables applied (1: one change)."""
+    nb = n_blocks if rows.size % n_blocks == 0 and bounds.size % n_blocks == 0 else 1
+    mr = rows.size // nb
+    ch = np.hstack([(new_rows != rows).reshape(nb, -1), (new_bounds != bounds).reshape(nb, -1)])
+    score = np.where(
+        ch, np.hstack([row_score.reshape(nb, -1), bound_score.reshape(nb, -1)]), -np.inf
+    )
+    blk = np.nonzero(ch.any(axis=1))[0]
+    j = np.argmax(score[blk], axis=1)
     rows, bounds = rows.copy(), bounds.copy()
-    i, j = int(np.argmax(rs)), int(np.argmax(bs))
-    if rs[i] >= bs[j]:
-        rows[i] = new_rows[i]
-    else:
-        bounds[j] = new_bounds[j]
+    is_row = j < mr
+    ri = blk[is_row] * mr + j[is_row]
+    rows[ri] = new_rows[ri]
+    bi = blk[~is_row] * (bounds.size // nb) + j[~is_row] - mr
+    bounds[bi] = new_bounds[bi]
     return rows, bounds
+
+
+class _Symmetric:
+    """A symmetric matrix held as its upper triangle (CSC), prepared for products."""
+
+    def __init__(self, upper: sp.csc_matrix):
+        self._upper, self._lower = upper, upper.T  # the transpose once, not per product
+        self._diag = upper.diagonal()
+
+    def __matmul__(self, z: np.ndarray) -> np.ndarray:
+        return self._upper @ z + self._lower @ z - self._diag * z
+
+
+class _StepView:
+    """The step's columns of one QP's A and P (views of the leading columns), with
+    what the rounds need of them prepared once: A_d' and |A_d|, and P_d as a
+    symmetric product."""
+
+    def __init__(self, lay: _KKTLayout, qp: QP):
+        self.qp = qp
+        A, P, nd = qp.A, qp.P, lay.n_d
+        self.A_d = sp.csc_matrix(
+            (A.data[: lay.nnz_Ad], A.indices[: lay.nnz_Ad], A.indptr[: nd + 1]),
+            shape=(lay.m, nd),
+        )
+        self.A_dT = self.A_d.T
+        self.A_abs = abs(self.A_d)
+        self.P_upper = sp.csc_matrix((P.data, P.indices, P.indptr[: nd + 1]), shape=(nd, nd))
+        self.P_d = _Symmetric(self.P_upper)
 
 
 def _bound_duals(qp: QP, z: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -249,6 +308,7 @@ class _KKTLayout:
         )
         self.dim = dim
         self._solver = None
+        self._last_view: _StepView | None = None
 
     def fits(self, qp: QP) -> bool:
         return (
@@ -260,19 +320,11 @@ class _KKTLayout:
         )
 
     # ---- one linear solve ---------------------------------------------------------------
-    def _A_d(self, qp: QP) -> sp.csc_matrix:
-        """The step's columns of A (a view of the leading columns)."""
-        A = qp.A
-        return sp.csc_matrix(
-            (A.data[: self.nnz_Ad], A.indices[: self.nnz_Ad], A.indptr[: self.n_d + 1]),
-            shape=(self.m, self.n_d),
-        )
-
-    def _P_d(self, qp: QP) -> sp.csc_matrix:
-        P = qp.P
-        return sp.csc_matrix(
-            (P.data, P.indices, P.indptr[: self.n_d + 1]), shape=(self.n_d, self.n_d)
-        )
+    def _view(self, qp: QP) -> _StepView:
+        """The step's parts of ``qp``, built once per QP for all its rounds."""
+        if self._last_view is None or self._last_view.qp is not qp:
+            self._last_view = _StepView(self, qp)
+        return self._last_view
 
     def solve(self, qp: QP, rows: np.ndarray, bounds: np.ndarray, delta: float):
         """(d, y, yb, rows, exact) of the equality-constrained QP on (rows, bounds),
@@ -284,8 +336,9 @@ class _KKTLayout:
         nd, m = self.n_d, self.m
         free = bounds == _FREE
         d_fix = np.where(bounds == _AT_LB, qp.lb[:nd], np.where(bounds == _AT_UB, qp.ub[:nd], 0.0))
-        A_d, P_d = self._A_d(qp), self._P_d(qp)
-        rows = self._settle_fixed_rows(qp, rows, free, A_d, d_fix)
+        v = self._view(qp)
+        A_d = v.A_d
+        rows = self._settle_fixed_rows(qp, rows, free, v, d_fix)
         active = _held(rows)
         y_fix = np.zeros(m)
         y_fix[rows == _ELASTIC_LO] = -qp.c[nd + self.slack_lo[rows == _ELASTIC_LO]]
@@ -293,12 +346,12 @@ class _KKTLayout:
         target = np.where(rows == _LOWER, qp.l, qp.u)
         target = np.where(active, target, 0.0)
         # right-hand side of the reduced system
-        rhs_top = -qp.c[:nd] - sym_matvec(P_d, d_fix) - A_d.T @ y_fix
+        rhs_top = -qp.c[:nd] - v.P_d @ d_fix - v.A_dT @ y_fix
         rhs_top = np.where(free, rhs_top, d_fix)
         rhs_bot = np.where(active, target - A_d @ d_fix, -y_fix)
         rhs = np.concatenate([rhs_top, rhs_bot])
         # matrix values on the fixed pattern
-        pv = P_d.data * (free[self.pr] & free[self.pc])
+        pv = v.P_upper.data * (free[self.pr] & free[self.pc])
         av = A_d.data * (active[self.ar] & free[self.ac])
         diag = np.concatenate([np.where(free, 0.0, 1.0), np.where(active, -delta, -1.0)])
         vals = np.concatenate([pv, av, diag])
@@ -313,11 +366,12 @@ class _KKTLayout:
             # refine against the unregularised matrix
             data0 = data.copy()
             data0[self.diag_bot] = np.where(active, 0.0, -1.0)
-            K0 = sp.csc_matrix((data0, self.indices, self.indptr), shape=(self.dim, self.dim))
+            K0 = _Symmetric(
+                sp.csc_matrix((data0, self.indices, self.indptr), shape=(self.dim, self.dim))
+            )
             scale = max(1.0, float(np.max(np.abs(rhs))))
-            diag0 = K0.diagonal()
             for _ in range(4):
-                r = rhs - sym_matvec(K0, x, diag0)
+                r = rhs - K0 @ x
                 res = float(np.max(np.abs(r)))
                 if not np.isfinite(res) or res <= 1e-12 * scale:
                     break
@@ -329,21 +383,21 @@ class _KKTLayout:
         exact = res <= 1e-9 * scale
         d, y = x[:nd], x[nd:]
         y = np.where(active, y, y_fix)
-        yb = -(sym_matvec(P_d, d) + qp.c[:nd] + A_d.T @ y)
+        yb = -(v.P_d @ d + qp.c[:nd] + v.A_dT @ y)
         yb = np.where(free, 0.0, yb)
         return d, y, yb, rows, exact
 
-    def _settle_fixed_rows(self, qp: QP, rows, free, A_d, d_fix):
+    def _settle_fixed_rows(self, qp: QP, rows, free, v: _StepView, d_fix):
         """Rows guessed active whose variables are all fixed cannot be held at their
         bound (the system would be singular): inactive when the fixed values satisfy
         them, elastic (or inactive without a slack) when not."""
         act = _held(rows)
-        n_free = abs(A_d) @ free.astype(float)
+        n_free = v.A_abs @ free.astype(float)
         stuck = act & (n_free == 0)
         if not stuck.any():
             return rows
         rows = rows.copy()
-        r = A_d @ d_fix
+        r = v.A_d @ d_fix
         below = stuck & (r < qp.l) & (self.slack_lo >= 0)
         above = stuck & (r > qp.u) & (self.slack_hi >= 0)
         rows[stuck] = _INACTIVE
@@ -356,7 +410,7 @@ class _KKTLayout:
         """Row and bound states that a solution (d, y, yb) points to."""
         nd = self.n_d
         tol = 1e-7
-        r = self._A_d(qp) @ d
+        r = self._view(qp).A_d @ d
         eq = qp.equality_rows
         sl, su = _bound_tol(tol, qp.l), _bound_tol(tol, qp.u)
         below = r < qp.l - sl
@@ -384,7 +438,7 @@ class _KKTLayout:
         the scores measuring how far each state's condition is violated; unchanged
         states mean (d, y, yb) is the QP's solution."""
         nd = self.n_d
-        r = self._A_d(qp) @ d
+        r = self._view(qp).A_d @ d
         l, u = qp.l, qp.u
         sl, su = _bound_tol(tol, l), _bound_tol(tol, u)
         nu_lo = np.where(self.slack_lo >= 0, qp.c[nd + np.maximum(self.slack_lo, 0)], np.inf)
@@ -444,7 +498,7 @@ class _KKTLayout:
     def full_solution(self, qp: QP, d, y, yb):
         """z = (d, slacks) and the bound duals of all variables (QPResult convention)."""
         nd = self.n_d
-        r = self._A_d(qp) @ d
+        r = self._view(qp).A_d @ d
         n_s = qp.P.shape[0] - nd
         s = np.zeros(n_s)
         lo_i = np.nonzero(self.slack_lo >= 0)[0]

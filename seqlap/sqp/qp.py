@@ -42,6 +42,8 @@ class QP:
 
     P is upper triangular CSC with the structure's fixed pattern; A is CSC with a
     fixed pattern.  ``n_d`` leading variables are the step, the rest slacks.
+    ``blocks`` > 0 says that the rows of A and the step's variables come in that
+    many blocks of equal size, one per interval, in order (0: no such structure).
     """
 
     P: sp.csc_matrix
@@ -52,6 +54,7 @@ class QP:
     lb: np.ndarray
     ub: np.ndarray
     n_d: int
+    blocks: int = 0
 
     @property
     def equality_rows(self) -> np.ndarray:
@@ -219,7 +222,7 @@ class QPStructure:
         u = (self.hi_rows - g_o).ravel()
         lbz = np.concatenate([lb, np.zeros(self.n_s)])
         ubz = np.concatenate([ub, np.full(self.n_s, np.inf)])
-        return QP(P=P, c=c, A=A, l=l, u=u, lb=lbz, ub=ubz, n_d=self.n_d)
+        return QP(P=P, c=c, A=A, l=l, u=u, lb=lbz, ub=ubz, n_d=self.n_d, blocks=self.n)
 
 
 def _assembly(rows, cols, shape, n_var, const_vals):
