@@ -106,7 +106,12 @@ class SQPOptions:
             one, if larger) at which a step that the merit rejects is still taken
             for its objective decrease (a filter-like rule against the trust
             region's crawl near a solution; 0 switches it off); see
-            :meth:`SQPSolver._objective_step`.
+            :meth:`SQPSolver._objective_step`.  1e-2 against 1e-3, measured: the
+            cold Berlin solve 59 iterations against 86 (the same lap); of the 50
+            random updates of ``benchmarks/random_updates.py`` two took 18 and 17
+            iterations against 32 and 30, the others as many; the three Berlin
+            scenarios, the example and ``handling_track`` (106 against 99) the
+            same laps.
         damp_local_step: scale the condensed local step (the Newton step on the
             collocation and load-transfer rows, which the radius does not bound) to
             the trust region, consistently in the QP's model; see
@@ -146,7 +151,7 @@ class SQPOptions:
     penalty_decrease: bool = True
     penalty_per_row: bool = True
     active_set: bool = True
-    max_violation_f_step: float = 1e-3
+    max_violation_f_step: float = 1e-2
     damp_local_step: bool = True
     qp_settings: dict[str, Any] = field(default_factory=dict)
     callback: Callable[[dict[str, Any]], None] | None = None
