@@ -37,7 +37,7 @@ import qdldl
 import scipy.sparse as sp
 
 from seqlap.sqp.backends import QPBackend, QPResult
-from seqlap.sqp.qp import QP, sym_matvec
+from seqlap.sqp.qp import QP, SymmetricUpper, sym_matvec
 
 # row states
 _INACTIVE, _LOWER, _UPPER, _EQUAL, _ELASTIC_LO, _ELASTIC_HI = range(6)
@@ -224,17 +224,6 @@ def _best_changes(rows, bounds, new_rows, new_bounds, row_score, bound_score, n_
     return rows, bounds
 
 
-class _Symmetric:
-    """A symmetric matrix held as its upper triangle (CSC), prepared for products."""
-
-    def __init__(self, upper: sp.csc_matrix):
-        self._upper, self._lower = upper, upper.T  # the transpose once, not per product
-        self._diag = upper.diagonal()
-
-    def __matmul__(self, z: np.ndarray) -> np.ndarray:
-        return self._upper @ z + self._lower @ z - self._diag * z
-
-
 class _StepView:
     """The step's columns of one QP's A and P (views of the leading columns), with
     what the rounds need of them prepared once: A_d' and |A_d|, and P_d as a
@@ -250,7 +239,7 @@ class _StepView:
         self.A_dT = self.A_d.T
         self.A_abs = abs(self.A_d)
         self.P_upper = sp.csc_matrix((P.data, P.indices, P.indptr[: nd + 1]), shape=(nd, nd))
-        self.P_d = _Symmetric(self.P_upper)
+        self.P_d = SymmetricUpper(self.P_upper)
 
 
 def _bound_duals(qp: QP, z: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -366,7 +355,7 @@ class _KKTLayout:
             # refine against the unregularised matrix
             data0 = data.copy()
             data0[self.diag_bot] = np.where(active, 0.0, -1.0)
-            K0 = _Symmetric(
+            K0 = SymmetricUpper(
                 sp.csc_matrix((data0, self.indices, self.indptr), shape=(self.dim, self.dim))
             )
             scale = max(1.0, float(np.max(np.abs(rhs))))

@@ -24,12 +24,22 @@ import numpy as np
 import scipy.sparse as sp
 
 
-def sym_matvec(P_upper: sp.spmatrix, z: np.ndarray, diag: np.ndarray | None = None) -> np.ndarray:
-    """(P + P' - diag P) z: the product with the symmetric matrix whose upper
-    triangle ``P_upper`` holds (the QPs' storage of P); ``diag`` is P's diagonal
-    when the caller has it (extracting it costs as much as the product)."""
-    d = P_upper.diagonal() if diag is None else diag
-    return P_upper @ z + P_upper.T @ z - d * z
+class SymmetricUpper:
+    """A symmetric matrix stored by its upper triangle (CSC, the QPs' storage of P),
+    prepared for repeated products: the transpose and diagonal are taken once."""
+
+    def __init__(self, upper: sp.spmatrix):
+        self._upper, self._lower = upper, upper.T
+        self._diag = upper.diagonal()
+
+    def __matmul__(self, z: np.ndarray) -> np.ndarray:
+        return self._upper @ z + self._lower @ z - self._diag * z
+
+
+def sym_matvec(P_upper: sp.spmatrix, z: np.ndarray) -> np.ndarray:
+    """(P + P' - diag P) z: one product with the symmetric matrix whose upper
+    triangle ``P_upper`` holds (for several, keep a :class:`SymmetricUpper`)."""
+    return SymmetricUpper(P_upper) @ z
 
 
 def _upper(M: sp.spmatrix) -> sp.csc_matrix:
