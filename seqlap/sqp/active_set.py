@@ -204,10 +204,9 @@ class ActiveSetQP(QPBackend):
         return None, None, None, None, None, k + 1
 
 
-def _best_changes(rows, bounds, new_rows, new_bounds, row_score, bound_score, n_blocks: int):
+def _best_changes(rows, bounds, new_rows, new_bounds, row_score, bound_score, nb: int):
     """(rows, bounds) with only the change of the largest score in each of
-    ``n_blocks`` equal blocks of rows and variables applied (1: one change)."""
-    nb = n_blocks if rows.size % n_blocks == 0 and bounds.size % n_blocks == 0 else 1
+    ``nb`` equal blocks of rows and variables applied (1: one change)."""
     mr = rows.size // nb
     ch = np.hstack([(new_rows != rows).reshape(nb, -1), (new_bounds != bounds).reshape(nb, -1)])
     score = np.where(
