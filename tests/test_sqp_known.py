@@ -89,12 +89,6 @@ def _steady_state(
     return float(res["f"]) * planner.track.length_m, np.asarray(res["x"]).ravel() * scale
 
 
-def _point(planner: Planner, w: np.ndarray) -> np.ndarray:
-    """(x, u) of the first grid point of the scaled variables ``w``, physical units."""
-    parts = planner.nlp.unpack(w)
-    return np.concatenate([parts["x"][0], parts["u"][0]])
-
-
 @pytest.fixture(scope="module")
 def steady_laps(circle) -> list[float]:
     """Lap times [s] of the steady-state optima found from a grid of starts on the
@@ -119,7 +113,7 @@ def _assert_steady(planner: Planner, w: np.ndarray, steady_laps: list[float]) ->
     assert np.ptp(v) <= 1e-6 * np.mean(v)
     assert np.all(np.abs(n_m - nlp.n_hi_m) <= 1e-6)  # left = inside
     lap_w = nlp.lap_time(w, planner._params)
-    point = _point(planner, w)
+    point = np.concatenate([parts["x"][0], parts["u"][0]])  # (x, u) at s = 0
     lap, xu = _steady_state(planner, point, warm=True)
     assert np.max(np.abs(xu[:5] - point[:5]) / np.maximum(1.0, np.abs(point[:5]))) <= 1e-6
     assert lap_w == pytest.approx(lap, rel=1e-6)
