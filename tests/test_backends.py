@@ -14,7 +14,7 @@ import pytest
 import scipy.sparse as sp
 
 from seqlap.errors import InputError
-from seqlap.sqp.backends import QPResult, make_backend
+from seqlap.sqp.backends import QPResult, RescuedQP, make_backend
 from seqlap.sqp.qp import QP
 
 BACKENDS = {
@@ -367,3 +367,16 @@ def test_piqp_leaves_out_rows_without_finite_bounds():
     np.testing.assert_allclose(r.z, ref.z, atol=1e-5)
     assert r.y[free_row] == 0.0
     assert kkt_residual(relaxed, r) < 1e-5
+
+
+def test_a_rescue_back_end_solves_what_the_first_leaves_unsolved(problem):
+    qp, z, _, _ = problem
+    # PIQP held to 3 iterations ends at its limit: Clarabel then solves the QP
+    rescued = RescuedQP(make_backend("piqp", {"max_iter": 3}), make_backend("clarabel"))
+    r = rescued.solve(qp)
+    assert r.status == "solved" and rescued.stats["rescued"] == 1
+    np.testing.assert_allclose(r.z, z, atol=1e-5)
+    assert r.iterations > 3
+    # a QP the first back end solves is not handed over
+    plain = RescuedQP(make_backend("piqp"), make_backend("clarabel"))
+    assert plain.solve(qp).status == "solved" and plain.stats["rescued"] == 0

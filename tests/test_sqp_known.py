@@ -221,7 +221,13 @@ def test_the_local_step_is_damped_to_the_trust_region() -> None:
         "devbot",
         1.0,
         fallback=False,
-        solver_options={"damp_local_step": False, "callback": records.append},
+        # without the rescue back end: with it, the undamped solve runs to its
+        # iteration limit instead (measured: 150 iterations, 371 QPs rescued, 9 min)
+        solver_options={
+            "damp_local_step": False,
+            "qp_rescue": None,
+            "callback": records.append,
+        },
     ).solve()
     assert undamped.status == "failed"
     assert max(r.get("local_step", 0.0) for r in records) > 1.0

@@ -232,16 +232,19 @@ class PIQPBackend(QPBackend):
     Measured on the Berlin replan QPs (21,728 variables, 11,640 rows): 24-28
     iterations and about 0.3 s per QP, against about 0.85 s for Clarabel's 24-26
     iterations; PIQP's other KKT solvers (condensed, multistage) were slower, and the
-    multistage one does not fit the lap's cyclic coupling.  Being an interior-point
-    method it takes no warm start: ``z0`` and ``y0`` are ignored (the active-set
-    layer in front of it does the warm starting).
+    multistage one does not fit the lap's cyclic coupling.  ``max_iter`` is 100: the
+    QPs it solves take 17-30 iterations, and those measured to run past that ran to
+    any limit (250 on the cold example at ds = 20 m; :class:`RescuedQP` hands them
+    to Clarabel).  Being an interior-point method it takes no warm start: ``z0``
+    and ``y0`` are ignored (the active-set layer in front of it does the warm
+    starting).
     """
 
     name = "piqp"
     DEFAULTS: ClassVar[dict[str, Any]] = {
         "eps_abs": 1e-9,
         "eps_rel": 1e-10,
-        "max_iter": 250,
+        "max_iter": 100,
         "verbose": False,
     }
 
@@ -303,6 +306,36 @@ def _piqp_status(text: str) -> str:
     if "max_iter" in text:
         return "max_iterations"
     return "failed"
+
+
+class RescuedQP(QPBackend):
+    """A back end with a second one for the QPs that the first does not solve.
+
+    A QP that ``first`` ends with ``max_iterations`` or ``failed`` is solved again by
+    ``rescue``; its result is returned, with the iterations and time of both.  The
+    SQP's QP is always feasible (elastic), so such an end is numerical, not a
+    property of the QP.  Measured on the cold example at ds = 20 m: from its 68th
+    iteration PIQP ended every QP at its limit of 250 iterations (the Hessian's
+    entries up to 1e12, the augmentation at its cap with an l1 weight of 1e4), and
+    the solve ``failed`` with the radius collapsed; Clarabel solved each of those
+    QPs in about 20 iterations.  ``stats["rescued"]`` counts the QPs handed over.
+    """
+
+    def __init__(self, first: QPBackend, rescue: QPBackend):
+        self.first, self.rescue = first, rescue
+        self.name = first.name
+        self.stats = {"rescued": 0}
+
+    def solve(self, qp: QP, z0=None, y0=None) -> QPResult:
+        res = self.first.solve(qp, z0, y0)
+        if res.status not in ("max_iterations", "failed"):
+            return res
+        self.stats["rescued"] += 1
+        again = self.rescue.solve(qp, z0, y0)
+        return QPResult(
+            again.status, again.z, again.y, again.y_bounds,
+            res.iterations + again.iterations, res.time_s + again.time_s,
+        )  # fmt: skip
 
 
 BACKENDS: dict[str, type[QPBackend]] = {

@@ -35,7 +35,7 @@ import numpy as np
 from seqlap.collocation import CollocationNLP
 from seqlap.errors import SeqlapError
 from seqlap.sqp.active_set import ActiveSetQP
-from seqlap.sqp.backends import make_backend
+from seqlap.sqp.backends import RescuedQP, make_backend
 from seqlap.sqp.linearise import Linearizer
 from seqlap.sqp.qp import QPStructure, sym_matvec
 
@@ -67,6 +67,9 @@ class SQPOptions:
 
     Attributes:
         qp: QP back end (``osqp``, ``clarabel``, ``piqp``, ``cvxpy``).
+        qp_rescue: back end for a QP that ``qp`` ends with ``max_iterations`` or
+            ``failed`` (:class:`seqlap.sqp.backends.RescuedQP`); None, or the same
+            name as ``qp``, for none.
         max_iter: outer iterations.
         tol_primal: largest violation of a row or bound, in the NLP's units.
         tol_dual: stationarity, scaled like IPOPT's dual infeasibility.
@@ -131,6 +134,7 @@ class SQPOptions:
     """
 
     qp: str = "piqp"
+    qp_rescue: str | None = "clarabel"
     max_iter: int = 150
     tol_primal: float = 1e-6
     tol_dual: float = 1e-6
@@ -177,7 +181,9 @@ class SQPResult:
         qp_layer: with ``active_set``, how this solve's QPs were solved: ``warm``
             (the remembered active set verified at once), ``rounds`` (after
             active-set rounds), ``inner`` (the back end was called), ``polished``
-            (the back end's solution made exact on its active set).
+            (the back end's solution made exact on its active set), ``careful``
+            (the rounds' retreats to one change per interval); with ``qp_rescue``,
+            ``rescued`` (QPs handed to the rescue back end).
     """
 
     status: str
@@ -235,6 +241,11 @@ class SQPSolver:
         )
         settings = {**QP_DEFAULTS.get(self.options.qp, {}), **self.options.qp_settings}
         self.backend = make_backend(self.options.qp, settings)
+        rescue = self.options.qp_rescue
+        if rescue is not None and rescue != self.options.qp:
+            self.backend = RescuedQP(
+                self.backend, make_backend(rescue, QP_DEFAULTS.get(rescue, {}))
+            )
         if self.options.active_set:
             self.backend = ActiveSetQP(self.backend)
         self._last_rho = 0.0
@@ -251,6 +262,12 @@ class SQPSolver:
             self.backend.forget()
 
     # ---- helpers ---------------------------------------------------------------------
+    def _layer_stats(self) -> dict[str, int]:
+        """The QP layers' counters so far: the active-set layer's and the rescue's."""
+        stats = dict(getattr(self.backend, "stats", {}))
+        stats.update(getattr(getattr(self.backend, "inner", None), "stats", {}))
+        return stats
+
     def _values_at(self, w: np.ndarray, P: np.ndarray) -> tuple[float, np.ndarray]:
         """Objective and rows (N, n_gs) at w."""
         nlp = self.nlp
@@ -335,7 +352,7 @@ class SQPSolver:
         n, na, ngs = nlp.n_intervals, lin_.na, nlp.n_g_stage
         t_start = time.perf_counter()
         lin_.restart()
-        layer0 = dict(getattr(self.backend, "stats", {}))
+        layer0 = self._layer_stats()
         P = np.asarray(params, dtype=float)
         w = np.clip(np.asarray(w0, dtype=float).copy(), nlp.lbw, nlp.ubw)
         if lam_g0 is not None:
@@ -524,7 +541,7 @@ class SQPSolver:
             kkt=kkt,
             history=history,
             timings=timings,
-            qp_layer={k: v - layer0[k] for k, v in getattr(self.backend, "stats", {}).items()},
+            qp_layer={k: v - layer0[k] for k, v in self._layer_stats().items()},
         )
 
     def _local_share(
