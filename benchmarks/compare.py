@@ -163,7 +163,14 @@ def replan_rows(
         params = prob.params(before.patched(update))
         return prob.ipopt.solve(params, first.w, first.lam_g, first.lam_x)
 
-    res, t = _median_run(warm_ipopt, repeats)
+    def fitted_before(then=None):
+        # the fitter holds the plan's map, as in a planner that receives the update:
+        # the timed refit then fits the update's patches, not a map it fitted already
+        prob.params(before)
+        if then is not None:
+            then()
+
+    res, t = _median_run(warm_ipopt, repeats, setup=fitted_before)
     lap = prob.nlp.lap_time(res.w, p1)
     row = Row(case, "ipopt-warm", res.status, lap, res.iterations, t, lap - ref)
     rows.append(_quality(row, prob.nlp, res.w, p1, cold.w))
@@ -194,7 +201,9 @@ def replan_rows(
                 r = solve(params, w0, lam0)
                 return r, win.stitch(first.w, first.lam_g, r.w, r.lam_g)[0]
 
-            (r, w_st), t = _median_run(window_run, repeats, setup=setups[label])
+            (r, w_st), t = _median_run(
+                window_run, repeats, setup=lambda then=setups[label]: fitted_before(then)
+            )
             lap = prob.nlp.lap_time(w_st, p1)
             viol = max(prob.nlp.violation(w_st, p1))
             status = r.status if viol <= 1e-6 else f"{r.status} (lap viol {viol:.1e})"
@@ -212,7 +221,7 @@ def replan_rows(
             # holds the plan's active set, not the answer of the run before
             s.solve(p0, first.w, first.lam_g)
 
-        r, t = _median_run(warm_sqp, repeats, setup=sqp_before)
+        r, t = _median_run(warm_sqp, repeats, setup=lambda then=sqp_before: fitted_before(then))
         lap = prob.nlp.lap_time(r.w, p1)
         row = Row(case, f"sqp-{name}", r.status, lap, r.iterations, t, lap - ref)
         rows.append(_quality(row, prob.nlp, r.w, p1, cold.w))

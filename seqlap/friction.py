@@ -41,7 +41,7 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 from matplotlib.path import Path as MplPath
@@ -119,6 +119,11 @@ class CirclePatch:
         inside = (x_m - self.x_m) ** 2 + (y_m - self.y_m) ** 2 <= self.radius_m**2
         return np.where(inside, self.mu, mu)
 
+    def extent(self) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max) in m: no point outside it is changed."""
+        r = self.radius_m
+        return self.x_m - r, self.x_m + r, self.y_m - r, self.y_m + r
+
 
 @dataclass(frozen=True)
 class PolygonPatch:
@@ -154,6 +159,11 @@ class PolygonPatch:
         inside = MplPath(np.asarray(self.vertices)).contains_points(points)
         return np.where(inside.reshape(x_m.shape), self.mu, mu)
 
+    def extent(self) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max) in m: no point outside it is changed."""
+        x, y = np.asarray(self.vertices).T
+        return float(x.min()), float(x.max()), float(y.min()), float(y.max())
+
 
 @dataclass(frozen=True)
 class ScalePatch:
@@ -169,6 +179,10 @@ class ScalePatch:
     def apply(self, x_m: np.ndarray, y_m: np.ndarray, mu: np.ndarray) -> np.ndarray:
         """Return ``mu * factor`` (the positions are not needed)."""
         return mu * self.factor
+
+    def extent(self) -> None:
+        """None: the scale changes every point."""
+        return None
 
 
 Patch = CirclePatch | PolygonPatch | ScalePatch
@@ -974,7 +988,7 @@ def _fit_range(
 
 
 def _erode(samples: np.ndarray, step_m: np.ndarray, erode_m: float) -> np.ndarray:
-    """Minimum of (N, M, 4) samples over +-erode_m along axis 1 (steps (N,) in m)."""
+    """Minimum of (N, 4, M) samples over +-erode_m along axis 2 (steps (N,) in m)."""
     from scipy.ndimage import minimum_filter1d
 
     half = np.ceil(erode_m / np.maximum(step_m, 1e-12) - 1e-9).astype(int)
@@ -983,7 +997,7 @@ def _erode(samples: np.ndarray, step_m: np.ndarray, erode_m: float) -> np.ndarra
         if h <= 0:
             continue
         rows = half == h
-        out[rows] = minimum_filter1d(samples[rows], size=2 * int(h) + 1, axis=1, mode="nearest")
+        out[rows] = minimum_filter1d(samples[rows], size=2 * int(h) + 1, axis=2, mode="nearest")
     return out
 
 
@@ -1024,6 +1038,31 @@ def fit_wheel_friction(
     return fitter.fit(friction_map)
 
 
+class _FitMemo(NamedTuple):
+    """A fitter's last map, its raw samples (N, 4, M) and (N, 4, 1) at the reference
+    line, and its fit: coefficients (N, 4, q) in centred form, and per grid point and
+    wheel (N, 4) the sum of the squared residuals and the largest absolute one."""
+
+    friction_map: FrictionMap
+    raw: np.ndarray
+    raw_ref: np.ndarray
+    coeffs: np.ndarray
+    sq_error: np.ndarray
+    max_error: np.ndarray
+
+
+def _extends(new: FrictionMap, old: FrictionMap) -> bool:
+    """True when ``new`` is ``old`` with (zero or more) patches applied on top."""
+    if not (isinstance(new, FrictionMap) and isinstance(old, FrictionMap)):
+        return False
+    k = len(old.patches)
+    return (
+        new._base is old._base
+        and new.outside_mu == old.outside_mu
+        and new.patches[:k] == old.patches
+    )
+
+
 class WheelFrictionFitter:
     """The map-independent part of :func:`fit_wheel_friction`, prepared once.
 
@@ -1032,6 +1071,13 @@ class WheelFrictionFitter:
     range; :meth:`fit` then only queries a map and solves.  A replan refits every
     friction update this way (on Berlin, ds = 3 m: about a fifth of the time of the
     whole fit).  Arguments as for :func:`fit_wheel_friction`.
+
+    It also keeps the last map it fitted, with its samples and fit: a map that is
+    that map with more patches on top (a replan's update, ``map.patched(...)``) is
+    then sampled by applying only the new patches to the kept samples, and refitted
+    only at the grid points whose samples changed.  The result is the same as a
+    full fit, to the bit (a patched map's mu is its base map's with the patches
+    applied in order).
     """
 
     def __init__(
@@ -1050,8 +1096,14 @@ class WheelFrictionFitter:
         n = n_lo[:, None] + width[:, None] * np.linspace(0.0, 1.0, n_samples)
         self.basis = basis
         self.n_lo_m, self.n_hi_m = n_lo, n_hi
-        self._sample_xy = _wheel_positions(track, vehicle, n)  # (N, M, 4) each
-        self._ref_xy = _wheel_positions(track, vehicle, np.zeros((n_points, 1)))
+        # wheel-major (N, 4, M) and (N, 4, 1): the fit's products and reductions then
+        # run over the last, contiguous axis
+        self._sample_xy = tuple(
+            np.ascontiguousarray(a.transpose(0, 2, 1)) for a in _wheel_positions(track, vehicle, n)
+        )
+        self._ref_xy = tuple(
+            a.transpose(0, 2, 1) for a in _wheel_positions(track, vehicle, np.zeros((n_points, 1)))
+        )
         self._sample_step_m = width / (n_samples - 1)
 
         mid = 0.5 * (n_lo + n_hi)
@@ -1076,7 +1128,18 @@ class WheelFrictionFitter:
         ridge = _RIDGE * np.trace(gram, axis1=1, axis2=2) / n_coeffs
         gram += ridge[:, None, None] * np.eye(n_coeffs)
         self._mid, self._centres, self._sigma = mid, centres, sigma
-        self._design, self._gram = design, gram
+        # the least-squares fit as one product: coeffs (N, 4, q) = samples (N, 4, M) @
+        # op (N, M, q), op = design gram^-1; residuals = coeffs @ design' - samples
+        self._op = np.ascontiguousarray(
+            np.linalg.solve(gram, design.transpose(0, 2, 1)).transpose(0, 2, 1)
+        )
+        self._design_t = np.ascontiguousarray(design.transpose(0, 2, 1))  # (N, q, M)
+        self._last: _FitMemo | None = None
+        # (N, 2) corners of the box around each grid point's sample positions
+        xs = np.concatenate([self._sample_xy[0], self._ref_xy[0]], axis=2)
+        ys = np.concatenate([self._sample_xy[1], self._ref_xy[1]], axis=2)
+        self._box_lo = np.column_stack([xs.min(axis=(1, 2)), ys.min(axis=(1, 2))])
+        self._box_hi = np.column_stack([xs.max(axis=(1, 2)), ys.max(axis=(1, 2))])
 
     def fit(self, friction_map: FrictionMap) -> WheelFriction:
         """Fit ``friction_map`` (patched or not) at every grid point and wheel.
@@ -1084,25 +1147,59 @@ class WheelFrictionFitter:
         Raises:
             InputError: wheel positions off the map (see :meth:`FrictionMap.mu`).
         """
-        basis, design = self.basis, self._design
-        samples = friction_map.mu(*self._sample_xy)  # (N, M, 4)
-        if basis.erode_m > 0.0:
-            samples = _erode(samples, self._sample_step_m, basis.erode_m)
-        mu_ref = friction_map.mu(*self._ref_xy)[:, 0]
-        rhs = np.matmul(design.transpose(0, 2, 1), samples)  # (N, q, 4)
-        coeffs = np.linalg.solve(self._gram, rhs)  # (N, q, 4)
-        residual = np.matmul(design, coeffs) - samples
+        basis = self.basis
+        last = self._last  # one read: a concurrent fit may replace it
+        rows: slice | np.ndarray
+        if last is not None and _extends(friction_map, last.friction_map):
+            raw, raw_ref = last.raw.copy(), last.raw_ref.copy()
+            hit = np.zeros(raw.shape[0], dtype=bool)
+            for patch in friction_map.patches[len(last.friction_map.patches) :]:
+                box = patch.extent()
+                k = slice(None) if box is None else np.flatnonzero(self._reaches(box))
+                raw[k] = patch.apply(self._sample_xy[0][k], self._sample_xy[1][k], raw[k])
+                raw_ref[k] = patch.apply(self._ref_xy[0][k], self._ref_xy[1][k], raw_ref[k])
+                hit[k] = True
+            hit = np.flatnonzero(hit)
+            rows = hit[np.any(raw[hit] != last.raw[hit], axis=(1, 2))]
+            if rows.size == raw.shape[0]:
+                rows = slice(None)  # a view, not a copy, of the operators below
+            coeffs = last.coeffs.copy()
+            sq_error, max_error = last.sq_error.copy(), last.max_error.copy()
+        else:
+            raw = friction_map.mu(*self._sample_xy)  # (N, 4, M)
+            raw_ref = friction_map.mu(*self._ref_xy)  # (N, 4, 1)
+            rows = slice(None)
+            coeffs = np.empty((raw.shape[0], 4, basis.n_coeffs))
+            sq_error, max_error = np.empty((2, raw.shape[0], 4))
+        if isinstance(rows, slice) or rows.size:
+            samples = raw[rows]
+            if basis.erode_m > 0.0:
+                samples = _erode(samples, self._sample_step_m[rows], basis.erode_m)
+            c = samples @ self._op[rows]  # (n, 4, q)
+            residual = c @ self._design_t[rows] - samples  # (n, 4, M)
+            coeffs[rows] = c
+            sq_error[rows] = np.einsum("kwm,kwm->kw", residual, residual)
+            max_error[rows] = np.abs(residual).max(axis=2)
+        self._last = _FitMemo(friction_map, raw, raw_ref, coeffs, sq_error, max_error)
         if basis.kind == "linear":
-            coeffs[:, 0, :] -= coeffs[:, 1, :] * self._mid[:, None]
+            coeffs = coeffs.copy()
+            coeffs[:, :, 0] -= coeffs[:, :, 1] * self._mid[:, None]
+        n_samples = raw.shape[0] * raw.shape[2]
 
         return WheelFriction(
             basis=basis,
             n_lo_m=_readonly(self.n_lo_m),
             n_hi_m=_readonly(self.n_hi_m),
-            coeffs=_readonly(coeffs.transpose(0, 2, 1)),
+            coeffs=_readonly(coeffs),
             centres_m=_readonly(self._centres),
             sigma_m=_readonly(self._sigma),
-            mu_ref=_readonly(mu_ref),
-            rms_error=_readonly(np.sqrt(np.mean(residual**2, axis=(0, 1)))),
-            max_error=_readonly(np.max(np.abs(residual), axis=(0, 1))),
+            mu_ref=_readonly(raw_ref[:, :, 0]),
+            rms_error=_readonly(np.sqrt(np.sum(sq_error, axis=0) / n_samples)),
+            max_error=_readonly(np.max(max_error, axis=0)),
         )
+
+    def _reaches(self, box: tuple[float, float, float, float]) -> np.ndarray:
+        """(N,) grid points with a sample position inside ``box`` (x0, x1, y0, y1), m."""
+        x0, x1, y0, y1 = box
+        lo, hi = self._box_lo, self._box_hi
+        return (hi[:, 0] >= x0) & (lo[:, 0] <= x1) & (hi[:, 1] >= y0) & (lo[:, 1] <= y1)

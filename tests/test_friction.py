@@ -454,16 +454,16 @@ def test_wheel_positions_on_a_straight_track():
     n_lo, n_hi = np.full(3, -1.0), np.full(3, 1.0)
     basis = FrictionBasis("linear", dn_m=0.5)
     fit_wheel_friction(track, VEHICLE, fmap, basis, n_lo_m=n_lo, n_hi_m=n_hi)
-    x, y = fmap.queries[0]  # the samples: (N, M, 4)
-    assert x.shape == (3, 5, 4)
+    x, y = fmap.queries[0]  # the samples, wheel-major: (N, 4, M)
+    assert x.shape == (3, 4, 5)
     n = np.linspace(-1.0, 1.0, 5)
     k = 2
-    np.testing.assert_allclose(x[k, :, WHEELS.index("fl")], 6.0 + 1.5)
-    np.testing.assert_allclose(x[k, :, WHEELS.index("rr")], 6.0 - 1.25)
-    np.testing.assert_allclose(y[k, :, WHEELS.index("fl")], n + 0.8)
-    np.testing.assert_allclose(y[k, :, WHEELS.index("fr")], n - 0.8)
-    np.testing.assert_allclose(y[k, :, WHEELS.index("rl")], n + 0.7)
-    np.testing.assert_allclose(y[k, :, WHEELS.index("rr")], n - 0.7)
+    np.testing.assert_allclose(x[k, WHEELS.index("fl")], 6.0 + 1.5)
+    np.testing.assert_allclose(x[k, WHEELS.index("rr")], 6.0 - 1.25)
+    np.testing.assert_allclose(y[k, WHEELS.index("fl")], n + 0.8)
+    np.testing.assert_allclose(y[k, WHEELS.index("fr")], n - 0.8)
+    np.testing.assert_allclose(y[k, WHEELS.index("rl")], n + 0.7)
+    np.testing.assert_allclose(y[k, WHEELS.index("rr")], n - 0.7)
 
 
 def test_wheel_positions_follow_heading_and_normal():
@@ -471,8 +471,8 @@ def test_wheel_positions_follow_heading_and_normal():
     fmap = FunctionMap(lambda x, y: np.ones_like(x))
     fit_wheel_friction(track, VEHICLE, fmap, n_lo_m=np.full(2, 0.5), n_hi_m=np.full(2, 0.5))
     x, y = fmap.queries[0]
-    np.testing.assert_allclose(x[1, 0], [-1.3, 0.3, -1.2, 0.2], atol=1e-12)
-    np.testing.assert_allclose(y[1, 0], [4.5, 4.5, 1.75, 1.75], atol=1e-12)
+    np.testing.assert_allclose(x[1, :, 0], [-1.3, 0.3, -1.2, 0.2], atol=1e-12)
+    np.testing.assert_allclose(y[1, :, 0], [4.5, 4.5, 1.75, 1.75], atol=1e-12)
 
 
 def test_mu_ref_is_the_map_at_n_zero():
@@ -712,3 +712,41 @@ def test_a_fitter_refits_new_maps_as_a_fresh_fit_does():
             np.testing.assert_array_equal(again.max_error, fresh.max_error)
         np.testing.assert_array_equal(first.coeffs, first_coeffs)
         assert not np.array_equal(fitter.fit(other).coeffs, first.coeffs)
+
+
+def test_a_fitter_refits_only_what_new_patches_change():
+    """A map that extends the last one with patches is refitted from the kept samples:
+    the same result as a fresh fit, to the bit, for every kind of patch and basis; a
+    map that does not extend it (another base, or patches not on top) is fitted in
+    full."""
+    track = straight_track(n_points=40, half_width=6.0)
+    x_mid = float(track.x_m[20])
+    base = FrictionMap.from_points(
+        np.repeat(np.linspace(-5.0, 125.0, 27), 9),
+        np.tile(np.linspace(-10.0, 10.0, 9), 27),
+        0.7 + 0.3 * np.random.default_rng(3).random(243),
+    )
+    circle = CirclePatch(x_mid, 1.0, 2.5, 0.4)
+    polygon = PolygonPatch(((x_mid + 5, -3.0), (x_mid + 9, -3.0), (x_mid + 7, 2.0)), 0.2)
+    far = CirclePatch(x_mid, 500.0, 3.0, 0.1)  # reaches no wheel: nothing to refit
+    sequence = [
+        base,
+        base.patched((circle,)),
+        base.patched((circle, polygon)),
+        base.patched((circle, polygon, far)),
+        base.patched((circle, polygon, far, ScalePatch(0.85))),
+        base.patched((polygon,)),  # not on top of the last: fitted in full
+        FrictionMap.constant(0.9).patched((circle,)),  # another base
+        FrictionMap.constant(0.9).patched((circle, circle)),
+    ]
+    for basis in (FrictionBasis(), FrictionBasis("linear"), FrictionBasis(erode_m=0.4)):
+        fitter = WheelFrictionFitter(track, VEHICLE, basis)
+        for fmap in sequence:
+            again, fresh = fitter.fit(fmap), fit_wheel_friction(track, VEHICLE, fmap, basis)
+            for name in ("coeffs", "mu_ref", "rms_error", "max_error"):
+                np.testing.assert_array_equal(getattr(again, name), getattr(fresh, name))
+    # the circle's refit touched only the grid points whose wheels it covers
+    fitter = WheelFrictionFitter(track, VEHICLE, FrictionBasis())
+    plain, patched = fitter.fit(base), fitter.fit(base.patched((circle,)))
+    moved = np.any(plain.coeffs != patched.coeffs, axis=(1, 2))
+    assert 0 < moved.sum() < 10 and moved[20]
