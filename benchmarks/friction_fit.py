@@ -3,7 +3,9 @@
 Run ``python benchmarks/friction_fit.py``.  Prints the time to load the Berlin
 friction maps, the time of sampling + fitting (median of several runs) with Gaussian
 and linear bases, and the fit errors, against the goal of <= 0.3 s for the Gaussian
-fit on the replanning path.  Skips with a message if ``../shared/data`` is absent.
+fit on the replanning path; then the refit of each scenario's update by a fitter that
+holds the plan's map (a replan's case: only the new patches are applied and
+refitted).  Skips with a message if ``../shared/data`` is absent.
 """
 
 from __future__ import annotations
@@ -38,7 +40,13 @@ def main() -> int:
         print(f"skipped: the shared data folder {DATA} is absent")
         return 0
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from seqlap.friction import FrictionBasis, FrictionMap, fit_wheel_friction, load_scenario
+    from seqlap.friction import (
+        FrictionBasis,
+        FrictionMap,
+        WheelFrictionFitter,
+        fit_wheel_friction,
+        load_scenario,
+    )
     from seqlap.track import Track
     from seqlap.vehicle import load_vehicle
 
@@ -88,6 +96,20 @@ def main() -> int:
         f"max error {fit.max_error.max():.3f} (a 6 m spot of mu 0.1 is a step across the width)"
     )
     verdicts.append((f"{scenario.name} gaussian", fit_s))
+    # a replan's refit: the planner's fitter holds the plan's map, the update adds patches
+    for path in sorted((DATA / "scenarios").glob("*.json")):
+        sc = load_scenario(path)
+        fitter = WheelFrictionFitter(track, vehicle, gauss)
+        times = []
+        for _ in range(FIT_RUNS):
+            fitter.fit(sc.friction)
+            start = time.perf_counter()
+            fitter.fit(sc.friction.patched(sc.update))
+            times.append(time.perf_counter() - start)
+        print(
+            f"{sc.name}: refit of the update by a fitter holding the plan's map "
+            f"{statistics.median(times) * 1e3:.1f} ms"
+        )
 
     print(f"\ngoal: Gaussian sampling + fit <= {GOAL_S} s")
     for label, seconds in verdicts:

@@ -1128,18 +1128,16 @@ class WheelFrictionFitter:
         ridge = _RIDGE * np.trace(gram, axis1=1, axis2=2) / n_coeffs
         gram += ridge[:, None, None] * np.eye(n_coeffs)
         self._mid, self._centres, self._sigma = mid, centres, sigma
-        # the least-squares fit as one product: coeffs (N, 4, q) = samples (N, 4, M) @
-        # op (N, M, q), op = design gram^-1; residuals = coeffs @ design' - samples
-        self._op = np.ascontiguousarray(
-            np.linalg.solve(gram, design.transpose(0, 2, 1)).transpose(0, 2, 1)
-        )
-        self._design_t = np.ascontiguousarray(design.transpose(0, 2, 1))  # (N, q, M)
+        # the normal equations gram c = design' samples per grid point and wheel
+        self._design, self._gram = design, gram  # (N, M, q), (N, q, q)
         self._last: _FitMemo | None = None
         # (N, 2) corners of the box around each grid point's sample positions
-        xs = np.concatenate([self._sample_xy[0], self._ref_xy[0]], axis=2)
-        ys = np.concatenate([self._sample_xy[1], self._ref_xy[1]], axis=2)
-        self._box_lo = np.column_stack([xs.min(axis=(1, 2)), ys.min(axis=(1, 2))])
-        self._box_hi = np.column_stack([xs.max(axis=(1, 2)), ys.max(axis=(1, 2))])
+        self._box_lo = np.column_stack(
+            [np.minimum(a.min(axis=(1, 2)), r.min(axis=(1, 2))) for a, r in self._paired_xy()]
+        )
+        self._box_hi = np.column_stack(
+            [np.maximum(a.max(axis=(1, 2)), r.max(axis=(1, 2))) for a, r in self._paired_xy()]
+        )
 
     def fit(self, friction_map: FrictionMap) -> WheelFriction:
         """Fit ``friction_map`` (patched or not) at every grid point and wheel.
@@ -1175,8 +1173,13 @@ class WheelFrictionFitter:
             samples = raw[rows]
             if basis.erode_m > 0.0:
                 samples = _erode(samples, self._sample_step_m[rows], basis.erode_m)
-            c = samples @ self._op[rows]  # (n, 4, q)
-            residual = c @ self._design_t[rows] - samples  # (n, 4, M)
+            # the right-hand side from the same operands, in the same layout, as a fit
+            # in the (N, M, 4) layout (the bit-identical results that tests and
+            # benchmarks compare; the Gaussian normal equations amplify rounding)
+            design_t = self._design[rows].transpose(0, 2, 1)  # (n, q, M)
+            rhs = np.matmul(design_t, np.ascontiguousarray(samples.transpose(0, 2, 1)))
+            c = np.linalg.solve(self._gram[rows], rhs).transpose(0, 2, 1)  # (n, 4, q)
+            residual = c @ design_t - samples  # (n, 4, M)
             coeffs[rows] = c
             sq_error[rows] = np.einsum("kwm,kwm->kw", residual, residual)
             max_error[rows] = np.abs(residual).max(axis=2)
@@ -1197,6 +1200,10 @@ class WheelFrictionFitter:
             rms_error=_readonly(np.sqrt(np.sum(sq_error, axis=0) / n_samples)),
             max_error=_readonly(np.max(max_error, axis=0)),
         )
+
+    def _paired_xy(self):
+        """((x samples, x reference), (y samples, y reference))."""
+        return zip(self._sample_xy, self._ref_xy, strict=True)
 
     def _reaches(self, box: tuple[float, float, float, float]) -> np.ndarray:
         """(N,) grid points with a sample position inside ``box`` (x0, x1, y0, y1), m."""
