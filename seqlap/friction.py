@@ -1077,7 +1077,8 @@ class WheelFrictionFitter:
     then sampled by applying only the new patches to the kept samples, and refitted
     only at the grid points whose samples changed.  The result is the same as a
     full fit, to the bit (a patched map's mu is its base map's with the patches
-    applied in order).
+    applied in order).  Fits may run in several threads: each reads the kept fit
+    once and replaces it whole.
     """
 
     def __init__(
