@@ -1133,12 +1133,11 @@ class WheelFrictionFitter:
         self._design, self._gram = design, gram  # (N, M, q), (N, q, q)
         self._last: _FitMemo | None = None
         # (N, 2) corners of the box around each grid point's sample positions
-        self._box_lo = np.column_stack(
-            [np.minimum(a.min(axis=(1, 2)), r.min(axis=(1, 2))) for a, r in self._paired_xy()]
-        )
-        self._box_hi = np.column_stack(
-            [np.maximum(a.max(axis=(1, 2)), r.max(axis=(1, 2))) for a, r in self._paired_xy()]
-        )
+        lo, hi = [], []
+        for a, r in zip(self._sample_xy, self._ref_xy, strict=True):  # x, then y
+            lo.append(np.minimum(a.min(axis=(1, 2)), r.min(axis=(1, 2))))
+            hi.append(np.maximum(a.max(axis=(1, 2)), r.max(axis=(1, 2))))
+        self._box_lo, self._box_hi = np.column_stack(lo), np.column_stack(hi)
 
     def fit(self, friction_map: FrictionMap) -> WheelFriction:
         """Fit ``friction_map`` (patched or not) at every grid point and wheel.
@@ -1201,10 +1200,6 @@ class WheelFrictionFitter:
             rms_error=_readonly(np.sqrt(np.sum(sq_error, axis=0) / n_samples)),
             max_error=_readonly(np.max(max_error, axis=0)),
         )
-
-    def _paired_xy(self):
-        """((x samples, x reference), (y samples, y reference))."""
-        return zip(self._sample_xy, self._ref_xy, strict=True)
 
     def _reaches(self, box: tuple[float, float, float, float]) -> np.ndarray:
         """(N,) grid points with a sample position inside ``box`` (x0, x1, y0, y1), m."""
