@@ -17,13 +17,15 @@ the solution (patching the map, refitting the per-wheel friction, solving).  The
 ratio column is the row's time over warm IPOPT's on the same case.
 
 The SQP's active-set layer keeps the last QP's active set from one solve to the
-next (a replan's first QP starts from the previous plan's).  So that a repeat does
-not start from the answer of the run before, every timed run is preceded, untimed,
-by what a real stream of solves would have done last: a cold solve forgets the
-active set, and a replan (full lap or window) first solves the plan's own problem
-from the plan, which leaves the plan's active set in the layer.  The window's
-solver is built before the runs (a :class:`seqlap.Planner` builds it on a window's
-first use, which costs a few tenths of a second more once).
+next.  So that a repeat does not start from the answer of the run before, the
+layer is emptied before every timed run: a cold solve's first QP then goes to the
+back end, and a replan's (full lap or window) is guessed from the plan's
+multipliers, as after :meth:`seqlap.Planner.adopt` of a plan solved elsewhere.
+(Until stop 14 a replan was preceded by an untimed solve of the plan's own
+problem, meant to leave the plan's active set in the layer; but that solve was
+optimal at once, solved no QP, and left the answer of the previous repeat there.)
+The window's solver is built before the runs (a :class:`seqlap.Planner` builds it
+on a window's first use, which costs a few tenths of a second more once).
 
 ``--quick`` runs the built-in example circuit at ds = 10 m with one repeat, in
 about two minutes: a smoke test of the whole pipeline, not the benchmark.
@@ -188,9 +190,9 @@ def replan_rows(
             solvers[f"sqp-{name}"] = lambda p, w0, lam0, s=sqp_win: s.solve(p, w0, lam0)
 
             def window_before(s=sqp_win):
-                # the window solved on the plan's own friction first: its active-set
-                # layer then holds the plan's active set, as in a stream of replans
-                s.solve(win.params(p0), *win.start(first.w, first.lam_g))
+                # an empty active-set layer: the first QP's set is guessed from the
+                # plan's multipliers, the same for every repeat (see the docstring)
+                s.forget_active_set()
 
             setups[f"sqp-{name}"] = window_before
         for label, solve in solvers.items():
@@ -217,9 +219,7 @@ def replan_rows(
             return s.solve(params, first.w, first.lam_g)
 
         def sqp_before(s=solver):
-            # the plan's own problem solved first (untimed): the active-set layer then
-            # holds the plan's active set, not the answer of the run before
-            s.solve(p0, first.w, first.lam_g)
+            s.forget_active_set()  # as window_before
 
         r, t = _median_run(warm_sqp, repeats, setup=lambda then=sqp_before: fitted_before(then))
         lap = prob.nlp.lap_time(r.w, p1)

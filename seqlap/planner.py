@@ -209,6 +209,12 @@ class Planner:
                     f"({self.track.name}, {self.model.name}, {self.nlp.n_w} variables)"
                 )
             self._last = solution
+            # the QP layers' active sets belong to the plans they were solved on: the
+            # next replan's first QP guesses its set from the adopted multipliers
+            for solver in (self._solver, *(s for _, s in self._windows.values())):
+                forget = getattr(solver, "forget_active_set", None)
+                if forget is not None:
+                    forget()
 
     def replan(
         self,

@@ -108,3 +108,30 @@ def test_best_changes_keeps_one_change_per_block() -> None:
     r, b = _best_changes(rows, bounds, new_rows, new_bounds, row_score, bound_score, 1)
     np.testing.assert_array_equal(r, rows)  # one change in all: the bound
     np.testing.assert_array_equal(b, [0, 2, 0, 0])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_seed_of_multipliers_replaces_the_back_end(seed) -> None:
+    """An empty layer given the row multipliers of a QP's solution (a plan's, from
+    another solver) solves that QP without the back end; and forget() drops a seed
+    as well as the remembered set.  As at a plan, the QP's step is small, no row is
+    elastic and the box is wide (a seed fixes bounds by their values at no step
+    only, and takes no row for elastic)."""
+    rng = np.random.default_rng(seed)
+    st = _structure()
+    H, C, q, J, g = _data(rng, scale=0.1)  # small residuals: no row elastic
+    box = np.full(N * NA, 100.0)
+    qp = st.build(H, q, J, g, -box, box, 5.0, C)
+    ref = make_backend("clarabel", {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10})
+    r0 = ref.solve(qp)
+    asq = ActiveSetQP(make_backend("clarabel", None), max_rounds=20)
+    asq.seed(r0.y)
+    res = asq.solve(qp)
+    assert res.status == "solved"
+    assert asq.stats["inner"] == 0 and asq.stats["warm"] + asq.stats["rounds"] == 1
+    assert np.max(np.abs(res.z[: st.n_d] - r0.z[: st.n_d])) < 1e-5
+    blind = ActiveSetQP(make_backend("clarabel", None))
+    blind.seed(r0.y)
+    blind.forget()
+    blind.solve(qp)
+    assert blind.stats["inner"] == 1

@@ -96,20 +96,41 @@ class ActiveSetQP(QPBackend):
         self._layout: _KKTLayout | None = None
         self._rows: np.ndarray | None = None
         self._bounds: np.ndarray | None = None
+        self._seed: np.ndarray | None = None
         self.stats = {"warm": 0, "rounds": 0, "inner": 0, "polished": 0, "careful": 0}
 
     def forget(self) -> None:
         """Drop the remembered active set (the next QP starts from the inner solver)."""
         self._rows = self._bounds = None
+        self._seed = None
+
+    def seed(self, y: np.ndarray) -> None:
+        """Row multipliers (m,) to guess the next QP's active set from, when the layer
+        holds none (a new layer, or after :meth:`forget`): rows by their multipliers
+        and their values at no step (a row violated there is held at its bound, not
+        elastic: the step is to meet it), bounds by their values only (the
+        multipliers of the variables' bounds are not known).  A warm start from a plan solved
+        elsewhere (IPOPT's, or one adopted by a planner) then starts from that
+        plan's active set instead of calling the inner back end."""
+        if self._rows is None:
+            self._seed = np.asarray(y, dtype=float)
 
     def solve(self, qp: QP, z0=None, y0=None) -> QPResult:
         t0 = time.perf_counter()
         if self._layout is None or not self._layout.fits(qp):
             self._layout = _KKTLayout(qp)
-            self.forget()
+            self._rows = self._bounds = None  # a seed stays: it is for this QP
         lay = self._layout
-        if z0 is not None and y0 is not None and self._rows is None:
+        if self._rows is None and self._seed is not None and self._seed.shape == qp.l.shape:
+            no_step = np.zeros(qp.n_d)
+            rows, self._bounds = lay.classify(qp, no_step, self._seed, no_step)
+            # a row violated at no step is to be met by the step: held, not elastic
+            eq = qp.equality_rows
+            rows = np.where(rows == _ELASTIC_LO, np.where(eq, _EQUAL, _LOWER), rows)
+            self._rows = np.where(rows == _ELASTIC_HI, np.where(eq, _EQUAL, _UPPER), rows)
+        elif z0 is not None and y0 is not None and self._rows is None:
             self._rows, self._bounds = lay.classify(qp, z0[: qp.n_d], y0, _bound_duals(qp, z0, y0))
+        self._seed = None
         n_lin = 0
         if self._rows is not None:
             out = self._rounds(qp, self._rows, self._bounds)

@@ -367,6 +367,8 @@ class SQPSolver:
         status = "max_iterations"
         z_warm = None
         y_warm = None
+        if lam_g0 is not None and isinstance(self.backend, ActiveSetQP):
+            self.backend.seed(lam_o.ravel())
         kkt = {"primal": np.inf, "dual": np.inf, "compl": np.inf}
         lin = None
         it = 0
