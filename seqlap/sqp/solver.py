@@ -345,7 +345,9 @@ class SQPSolver:
     ) -> SQPResult:
         """Solve for stage parameters ``params`` (N, n_p) from the scaled ``w0``.
 
-        ``lam_g0`` (n_g,) warm-starts the multipliers (e.g. from a previous solve).
+        ``lam_g0`` (n_g,) warm-starts the multipliers (e.g. from a previous solve),
+        and seeds the first QP's active set when the QP layer holds none
+        (:meth:`seqlap.sqp.active_set.ActiveSetQP.seed`).
         """
         opt = self.options
         nlp, lin_ = self.nlp, self.lin
