@@ -124,7 +124,7 @@ def test_a_seed_of_multipliers_replaces_the_back_end(seed) -> None:
     qp = st.build(H, q, J, g, -box, box, 5.0, C)
     ref = make_backend("clarabel", {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10})
     r0 = ref.solve(qp)
-    asq = ActiveSetQP(make_backend("clarabel", None), max_rounds=20)
+    asq = ActiveSetQP(make_backend("clarabel", None))
     asq.seed(r0.y)
     res = asq.solve(qp)
     assert res.status == "solved"

@@ -109,9 +109,9 @@ class ActiveSetQP(QPBackend):
         holds none (a new layer, or after :meth:`forget`): rows by their multipliers
         and their values at no step (a row violated there is held at its bound, not
         elastic: the step is to meet it), bounds by their values only (the
-        multipliers of the variables' bounds are not known).  A warm start from a plan solved
-        elsewhere (IPOPT's, or one adopted by a planner) then starts from that
-        plan's active set instead of calling the inner back end."""
+        multipliers of the variables' bounds are not known).  A warm start from a
+        plan solved elsewhere (IPOPT's, or one adopted by a planner) then starts
+        from that plan's active set instead of calling the inner back end."""
         if self._rows is None:
             self._seed = np.asarray(y, dtype=float)
 
