@@ -70,7 +70,12 @@ class SQPOptions:
         qp_rescue: back end for a QP that ``qp`` ends with ``max_iterations`` or
             ``failed`` (:class:`seqlap.sqp.backends.RescuedQP`); None, or the same
             name as ``qp``, for none.
-        max_iter: outer iterations.
+        max_iter: outer iterations.  300: cold on Catalunya and Shanghai (ds = 3 m)
+            the SQP reaches ``optimal`` in 209 and 218 iterations (at 150 it stopped
+            0.036 s and 0.006 s from the end, still descending); in between it
+            crawls through a stretch where the reduced Hessian is indefinite on the
+            estimated active set (blocks clipped, see :mod:`seqlap.sqp.linearise`),
+            where the race line moves by up to 1.2 m.  IPOPT's default is 3000.
         tol_primal: largest violation of a row or bound, in the NLP's units.
         tol_dual: stationarity, scaled like IPOPT's dual infeasibility.
         tol_compl: complementarity, scaled like IPOPT's.
@@ -135,7 +140,7 @@ class SQPOptions:
 
     qp: str = "piqp"
     qp_rescue: str | None = "clarabel"
-    max_iter: int = 150
+    max_iter: int = 300
     tol_primal: float = 1e-6
     tol_dual: float = 1e-6
     tol_compl: float = 1e-6
