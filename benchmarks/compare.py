@@ -29,6 +29,9 @@ on a window's first use, which costs a few tenths of a second more once).
 
 ``--quick`` runs the built-in example circuit at ds = 10 m with one repeat, in
 about two minutes: a smoke test of the whole pipeline, not the benchmark.
+``--merge A,B --out compare`` solves nothing: it joins the rows of earlier runs'
+``benchmarks/results/A.csv``, ``B.csv`` into one table (for instance the cold rows
+of one run and the scenario rows of another).
 """
 
 from __future__ import annotations
@@ -324,6 +327,29 @@ def write_outputs(rows: list[Row], stem: str, note: str) -> str:
     return table
 
 
+def read_rows(stem: str) -> list[Row]:
+    """The rows of an earlier run's ``benchmarks/results/<stem>.csv``."""
+    path = RESULTS / f"{stem}.csv"
+    if not path.is_file():
+        raise SystemExit(f"compare: {path} not found (--merge takes stems of earlier runs)")
+    with open(path, newline="") as fh:
+        return [
+            Row(
+                case=r["case"],
+                solver=r["solver"],
+                status=r["status"],
+                lap_time_s=float(r["lap_time_s"]),
+                iterations=int(r["iterations"]),
+                time_s=float(r["time_s"]),
+                diff_s=float(r["diff_s"]),
+                ratio=float(r["ratio"]),
+                viol=float(r["max_violation"]),
+                line_dev_m=float(r["line_dev_m"]),
+            )
+            for r in csv.DictReader(fh)
+        ]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="example circuit, ds 10 m, 1 repeat")
@@ -342,7 +368,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--out", default=None, help="file stem in benchmarks/results (default compare[_quick])"
     )
+    parser.add_argument(
+        "--merge", default=None, help="join earlier runs' CSVs (stems, comma separated); no solves"
+    )
     args = parser.parse_args(argv)
+    if args.merge:
+        stems = [m for m in args.merge.split(",") if m]
+        merged = [row for stem in stems for row in read_rows(stem)]
+        note = (
+            f"The rows of {', '.join(f'benchmarks/results/{m}.csv' for m in stems)} (see their "
+            ".md files for how each was run). Command: python benchmarks/compare.py --merge "
+            f"{args.merge} --out {args.out or 'compare'}"
+        )
+        print(write_outputs(merged, args.out or "compare", note))
+        return 0
     if args.qp is None:
         args.qp = "piqp,clarabel,cvxpy" if args.quick else ",".join(SQP_BACKENDS)
     backends = tuple(b for b in args.qp.split(",") if b)
