@@ -160,6 +160,31 @@ def test_sqp_starts_from_an_infeasible_linearisation(circle, steady_laps) -> Non
     _assert_steady(circle, res.w, steady_laps)
 
 
+def test_a_time_limit_ends_the_solve_as_an_iteration_limit_does(circle) -> None:
+    import time
+
+    nlp, params = circle.nlp, circle._params
+    w0 = initial_guess(nlp, params)
+    full = SQPSolver(nlp, SQPOptions()).solve(params, w0)
+    assert full.status == "optimal" and full.iterations > 3
+    # no time at all: the limit is checked before the first QP
+    none = SQPSolver(nlp, SQPOptions(max_time_s=0.0)).solve(params, w0)
+    assert none.status == "max_iterations" and none.iterations == 0 and none.history == []
+    # every iteration made to last at least 0.4 s (a slow callback): a limit of 1 s
+    # stops the solve after at most three QPs on any machine
+    records: list[dict] = []
+
+    def slow(record: dict) -> None:
+        records.append(record)
+        time.sleep(0.4)
+
+    res = SQPSolver(nlp, SQPOptions(max_time_s=1.0, callback=slow)).solve(params, w0)
+    assert res.status == "max_iterations"
+    assert 1 <= res.iterations <= 3 and len(records) == res.iterations
+    assert res.solve_time_s >= 1.0
+    assert res.kkt["dual"] > SQPOptions().tol_dual or res.kkt["primal"] > SQPOptions().tol_primal
+
+
 def test_no_grip_across_the_width_is_infeasible_for_both_solvers(circle) -> None:
     spot = CirclePatch(x_m=RADIUS_M, y_m=0.0, radius_m=15.0, mu=0.0)  # 8 m wide track
     gripless = FrictionMap.constant(1.0).patched((spot,))

@@ -76,6 +76,11 @@ class SQPOptions:
             crawls through a stretch where the reduced Hessian is indefinite on the
             estimated active set (blocks clipped, see :mod:`seqlap.sqp.linearise`),
             where the race line moves by up to 1.2 m.  IPOPT's default is 3000.
+        max_time_s: wall-time limit of one solve [s] (None: none), checked before
+            each iteration's QP; a solve that reaches it ends like one that reaches
+            ``max_iter`` (``max_iterations``, or ``acceptable`` within the looser
+            tolerances), as IPOPT's ``max_wall_time`` does.  For a planning stack
+            whose replan is worthless after a deadline.
         tol_primal: largest violation of a row or bound, in the NLP's units.
         tol_dual: stationarity, scaled like IPOPT's dual infeasibility.
         tol_compl: complementarity, scaled like IPOPT's.
@@ -141,6 +146,7 @@ class SQPOptions:
     qp: str = "piqp"
     qp_rescue: str | None = "clarabel"
     max_iter: int = 300
+    max_time_s: float | None = None
     tol_primal: float = 1e-6
     tol_dual: float = 1e-6
     tol_compl: float = 1e-6
@@ -399,7 +405,9 @@ class SQPSolver:
             ):
                 status = "optimal"
                 break
-            if it == opt.max_iter:
+            if it == opt.max_iter or (
+                opt.max_time_s is not None and time.perf_counter() - t_start >= opt.max_time_s
+            ):
                 break
             # ---- QP
             nu_rows = np.maximum(self._penalty(nu_rows, lam_o, lin.lam_local), nu_floor)
