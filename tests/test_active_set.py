@@ -93,6 +93,38 @@ def test_wrong_guess_falls_back_to_the_back_end() -> None:
     )
 
 
+def test_a_flood_of_changes_goes_to_the_back_end_after_one_round() -> None:
+    """A remembered set that the first round would change in more places than the QP
+    has intervals is given up at once (the rounds would diverge), while the back end's
+    solution is still polished on its own set."""
+    st = _structure()
+    asq = ActiveSetQP(make_backend("clarabel", None))
+    H, C, q, J, g = _data(np.random.default_rng(5))
+    box = np.full(N * NA, 0.8)
+    asq.solve(st.build(H, q, J, g, -box, box, 5.0, C))
+    lay = asq._layout
+    solves: list[int] = []
+    at_inner: list[int] = []
+    layout_solve, inner_solve = lay.solve, asq.inner.solve
+
+    def counted(*args, **kwargs):
+        solves.append(1)
+        return layout_solve(*args, **kwargs)
+
+    def inner(*args, **kwargs):
+        at_inner.append(len(solves))
+        return inner_solve(*args, **kwargs)
+
+    lay.solve, asq.inner.solve = counted, inner
+    H2, C2, q2, J2, g2 = _data(np.random.default_rng(105), scale=3.0)
+    qp2 = st.build(H2, q2, J2, g2, -box, box, 5.0, C2)
+    res = asq.solve(qp2)
+    assert at_inner == [1]  # one round, then the back end
+    assert asq.stats["polished"] == 2 and res.status == "solved"
+    ref = make_backend("clarabel", {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10}).solve(qp2)
+    assert np.max(np.abs(res.z[: st.n_d] - ref.z[: st.n_d])) < 1e-5
+
+
 def test_best_changes_keeps_one_change_per_block() -> None:
     # 2 blocks of 3 rows and 2 variables; block 0 proposes a row and a bound change,
     # block 1 two row changes

@@ -148,7 +148,7 @@ class ActiveSetQP(QPBackend):
         # the SQP was measured to converge in 6 iterations from the polished vertex
         # solutions against 13 from Clarabel's own on the Berlin wet-apex replan)
         rows, bounds = lay.classify(qp, res.z[: qp.n_d], res.y, res.y_bounds[: qp.n_d])
-        out = self._rounds(qp, rows, bounds)
+        out = self._rounds(qp, rows, bounds, guess=False)
         n_lin += out[-1]
         if out[0] is not None:
             self.stats["polished"] += 1
@@ -174,9 +174,15 @@ class ActiveSetQP(QPBackend):
         z, y_bounds = self._layout.full_solution(qp, d, y, yb)
         return QPResult("solved", z, y, y_bounds, iterations, time.perf_counter() - t0)
 
-    def _rounds(self, qp: QP, rows: np.ndarray, bounds: np.ndarray):
+    def _rounds(self, qp: QP, rows: np.ndarray, bounds: np.ndarray, guess: bool = True):
         """Primal-dual active-set rounds from (rows, bounds); (d, y, yb, rows, bounds,
         n_solves) when a guess verifies, else (None, ..., n_solves).
+
+        With ``guess`` (a remembered or seeded set, not the back end's solution to
+        polish), a first round that proposes more changes than the QP has intervals
+        ends the rounds at once: on the Berlin replans that saved 5 of the rain
+        onset's 22 solves in failed rounds and 209 of the oil-spot window's 615
+        (1.4 s of 16 s), with the same QPs verified and the same iterates.
 
         When the changes of a round, all applied at once, make the next round's
         changes grow (the working set nearly dependent), the rounds go back one round
@@ -205,6 +211,12 @@ class ActiveSetQP(QPBackend):
                     break
                 return d, y, yb, rows, bounds, k + 1
             changed = int(np.sum(new_rows != rows) + np.sum(new_bounds != bounds))
+            if guess and k == 0 and 0 < qp.blocks < changed:
+                # more changes than intervals at the first round: a flood, not a
+                # correction of the guess (measured on the Berlin replans: every such
+                # start diverged, e.g. 3,601, then 10,548 changes; none that verified
+                # began with more than 134 on the lap's 776 intervals)
+                break
             if changed > max(2 * n_changed, 20):
                 # the rounds diverge (measured: 35, 176, 1650, ... changes)
                 if careful or not self.careful or last is None or qp.blocks <= 0:
