@@ -2,6 +2,7 @@
 
     python benchmarks/all_tracks.py [--qp piqp] [--ds 3] [--tracks A,B,...]
                                     [--max-length-m L] [--out FILE.md]
+    python benchmarks/all_tracks.py --merge A.md,B.md --out FILE.md
 
 For each track (shortest first): devbot, double track, mu = 1, the track's default
 preparation at ``--ds``; IPOPT and the SQP each solve from the same initial guess.
@@ -9,6 +10,10 @@ One row per track with the length, both lap times and their difference (s and %)
 iterations, solve wall times (builds excluded) and the time ratio SQP / IPOPT.  Rows
 are printed and written to ``benchmarks/results/all_tracks.md`` as they finish, so a
 partial run still leaves its table.  Needs ``../shared/data``.
+
+``--merge`` joins the tables of runs made in parallel (one per core, each with its
+own ``--tracks`` and ``--out``) into one, sorted by length; where a track is in more
+than one table, the last one given wins.
 """
 
 from __future__ import annotations
@@ -44,7 +49,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tracks", default="", help="comma-separated track names (stems)")
     parser.add_argument("--max-length-m", type=float, default=float("inf"))
     parser.add_argument("--out", default=str(OUT), help=f"Markdown table (default {OUT})")
+    parser.add_argument("--merge", default="", help="comma-separated tables to join into --out")
     args = parser.parse_args(argv)
+    if args.merge:
+        return merge([Path(f) for f in args.merge.split(",") if f], Path(args.out))
     paths = sorted((DATA / "tracks").glob("*.csv"))
     if not paths:
         print(f"all_tracks: no tracks at {DATA / 'tracks'}", file=sys.stderr)
@@ -92,6 +100,25 @@ def main(argv: list[str] | None = None) -> int:
             + "\n"
         )
         Path(args.out).write_text("\n".join(rows) + "\n" + note)
+    return 0
+
+
+def merge(tables: list[Path], out: Path) -> int:
+    """Join the rows of ``tables`` (this script's Markdown output) into ``out``, by length."""
+    rows: dict[str, str] = {}
+    for table in tables:
+        if not table.is_file():
+            print(f"all_tracks: --merge: no table at {table}", file=sys.stderr)
+            return 2
+        for line in table.read_text().splitlines():
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            if line.startswith("| ") and len(cells) == 13 and cells[1].isdigit():
+                rows[cells[0]] = line
+    ordered = sorted(rows.values(), key=lambda line: int(line.split("|")[2]))
+    sources = ", ".join(t.name for t in tables)
+    note = f"\n{len(ordered)} tracks, merged from {sources} (see each for its command).\n"
+    out.write_text("\n".join([HEAD, *ordered]) + "\n" + note)
+    print(f"all_tracks: {len(ordered)} rows -> {out}")
     return 0
 
 
