@@ -47,6 +47,10 @@ DEFAULT_QP = "piqp"
 #: Window solvers a planner keeps (the most recently used): each holds its QP
 #: solver's factorisations, and a car replans windows at ever new places.
 WINDOW_SOLVERS_KEPT = 8
+#: Row violation (in the NLP's row units) above which a plan outside a window no
+#: longer counts as feasible under a new friction map: the SQP's default
+#: ``tol_primal``, and the issue's bound on a solution's violation.
+PRIMAL_TOL = 1e-6
 
 
 @dataclass(frozen=True)
@@ -237,6 +241,9 @@ class Planner:
                 previous solution; the window's solver is built on first use and
                 kept for later replans of the same stretch (the solvers of the
                 ``WINDOW_SOLVERS_KEPT`` most recently used stretches are kept).
+                An update that reaches beyond the window, where the kept plan then
+                violates the new friction's rows, gives an ``infeasible`` solution
+                at once (no solver run) whose ``stats["reason"]`` says where.
 
         Returns:
             The new solution; ``stats`` holds ``fit_time_s`` and the total time from
@@ -308,6 +315,9 @@ class Planner:
         if certain is not None:
             return certain  # the stitched lap keeps the gripless points, wherever they are
         win, solver = self._window_solver(window)
+        outside = self._violated_outside(win, params, last, fit_time_s, t_start)
+        if outside is not None:
+            return outside
         p_win = win.params(params)
         w0, lam0 = win.start(last.w, last.lam_g)
         if self.solver_name == "sqp":
@@ -339,6 +349,35 @@ class Planner:
         )
         return self._solution(
             params, w, res, lam_g, stats, self.solver_name, self.qp_name, res.solve_time_s
+        )
+
+    def _violated_outside(
+        self, win, params, last: Solution, fit_time_s: float, t_start: float
+    ) -> Solution | None:
+        """An ``infeasible`` Solution at the plan ``last`` when the new friction makes
+        it violate rows outside the window ``win`` (which a window replan keeps as
+        they are), else None; no solver is run then, and ``stats["reason"]`` says
+        where and what to do.  A violation counts when it exceeds both the
+        solver's primal tolerance and the plan's own largest violation."""
+        tol = max(PRIMAL_TOL, last.max_violation)
+        viol = win.outside_violation(last.w, params)
+        bad = np.flatnonzero(viol > tol)
+        if bad.size == 0:
+            return None
+        s_m = self.nlp.s_m
+        reason = (
+            f"the friction update reaches outside the window (s = {win.s_start_m:.1f} m "
+            f"over {win.length_m:.1f} m): the current plan, which a window replan keeps "
+            "there, no longer satisfies the rows that friction enters (tyre forces, Kamm "
+            f"circles) on {bad.size} interval(s) between "
+            f"s = {s_m[bad[0]]:.1f} m and s = {s_m[bad[-1]]:.1f} m (largest violation "
+            f"{viol[bad].max():.3g}); widen the window to cover them or replan the full lap"
+        )
+        log.info("infeasible: %s", reason)
+        stats = {"reason": reason, "fit_time_s": fit_time_s}
+        stats["total_time_s"] = time.perf_counter() - t_start
+        return self._solution(
+            params, last.w, _NOT_RUN, last.lam_g, stats, self.solver_name, self.qp_name, 0.0
         )
 
     def _certainly_infeasible(

@@ -118,6 +118,22 @@ class Window:
         L[self.blocks[: self.m]] = np.where(kept[: self.m], Lw[: self.m], inner)
         return W.ravel(), L.ravel()
 
+    def outside_violation(self, w_full: np.ndarray, full_params: np.ndarray) -> np.ndarray:
+        """(N,) largest row violation of each lap interval the window keeps, at the
+        plan ``w_full`` with the stage parameters ``full_params`` (N, n_p); zero on
+        the window's own intervals.
+
+        A window replan leaves those intervals as the plan has them, so where a
+        friction update reaches beyond the window and the plan now asks for more
+        grip than there is, the stitched lap would violate the new rows there.
+        """
+        full = self.full
+        g = full.evaluate(w_full, full_params)["g"]
+        viol = np.maximum(np.maximum(full.lbg - g, g - full.ubg), 0.0)
+        per_interval = viol.reshape(full.n_intervals, full.n_g_stage).max(axis=1)
+        per_interval[self.blocks[: self.m]] = 0.0
+        return per_interval
+
     def _kept_rows(self) -> np.ndarray:
         """(m+1, n_gs) mask of the window's rows that keep a bound (not relaxed)."""
         kept = np.isfinite(self.nlp.lbg) | np.isfinite(self.nlp.ubg)

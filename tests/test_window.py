@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -40,6 +42,27 @@ def test_window_replan_is_feasible_and_only_changes_the_window(planned) -> None:
     assert full.status == "optimal"
     assert full.lap_time_s <= win.lap_time_s + 1e-6
     assert win.lap_time_s > first.lap_time_s  # less grip costs time
+
+
+def test_an_update_beyond_the_window_is_refused_not_stitched(planned) -> None:
+    planner, first, patch, s_patch = planned
+    planner._last, planner.friction = first, FrictionMap.constant(1.0)
+    # the same patch, but a window that ends 100 m before it: the kept plan there
+    # would ask the wet patch for dry grip
+    win = planner.replan(patch, window=(s_patch - 450.0, 300.0))
+    assert win.status == "infeasible"
+    assert win.iterations == 0
+    assert "outside the window" in win.stats["reason"]
+    assert "widen the window" in win.stats["reason"]
+    assert planner.last is first  # not a plan to warm-start from
+    # the reason names where: s of the violated intervals lies around the patch
+    lo, hi = (
+        float(v) for v in re.findall(r"s = ([0-9.]+) m and s = ([0-9.]+) m", win.stats["reason"])[0]
+    )
+    assert lo - 60.0 <= s_patch <= hi + 60.0
+    # a global scaling changes friction everywhere: refused for any window
+    planner.friction = FrictionMap.constant(1.0)
+    assert planner.replan(0.7, window=(s_patch - 150.0, 350.0)).status == "infeasible"
 
 
 def test_window_needs_a_plan_and_a_sane_length(planned) -> None:
