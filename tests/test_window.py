@@ -65,6 +65,26 @@ def test_an_update_beyond_the_window_is_refused_not_stitched(planned) -> None:
     assert planner.replan(0.7, window=(s_patch - 150.0, 350.0)).status == "infeasible"
 
 
+def test_a_window_whose_pinned_exit_cannot_be_reached_is_infeasible(planned) -> None:
+    ipopt, first, _, _ = planned
+    sqp = Planner(ipopt.track, "devbot", 1.0, fallback=False)
+    # a wet patch where the plan accelerates hardest, the window ending 30 m after
+    # it: with less traction the car cannot reach the plan's exit speed there
+    k = int(np.argmax(first.ax_mps2))
+    patch = [CirclePatch(float(first.x_m[k]), float(first.y_m[k]), 15.0, 0.3)]
+    window = (float(ipopt.track.s_m[k]) - 150.0, 195.0)
+    statuses = {}
+    for planner in (sqp, ipopt):
+        planner.adopt(first)
+        planner.friction = FrictionMap.constant(1.0)
+        sol = planner.replan(patch, window=window)
+        statuses[planner.solver_name] = sol.status
+        assert sol.max_violation > 1e-2
+        assert planner.last is first
+    # the SQP says so (it crawled to its iteration limit before the stall rule)
+    assert statuses == {"sqp": "infeasible", "ipopt": "infeasible"}
+
+
 def test_window_needs_a_plan_and_a_sane_length(planned) -> None:
     planner, *_ = planned
     with pytest.raises(InputError, match="whole"):

@@ -59,6 +59,11 @@ LOCAL_STEP_NEGLIGIBLE = 1e-6
 #: Times the l1 weight is raised tenfold (and the radius reset) when the trust region
 #: collapses at an infeasible point, before the solve ends there.
 PENALTY_BOOSTS = 3
+#: Iterations within which the violation must fall by 1 % while some l1 weight is at
+#: ``penalty_max`` and the QP leaves rows elastic; else the solve ends ``infeasible``
+#: (measured: a window whose pinned exit speed cannot be reached after a wet patch
+#: crawled at a violation of 1.79e-2 from iteration 90 to the limit of 300).
+INFEASIBLE_STALL_ITER = 30
 
 
 @dataclass(frozen=True)
@@ -387,6 +392,9 @@ class SQPSolver:
         it = 0
         need_lin = True
         qp_failed = False
+        rejected = False  # a step was rejected by the merit since the last accepted one
+        stall: tuple[int, float] | None = None  # (iteration, violation) at the l1 cap
+        stalled = False
         boosts, nu_floor = 0, 0.0  # l1 weight raised where the merit stalled infeasible
         local_step = 0.0  # max |e| of the condensed local step (not bounded by the radius)
         for it in range(opt.max_iter + 1):
@@ -431,8 +439,15 @@ class SQPSolver:
                 need_lin = False
                 z_warm = y_warm = None
                 if radius < opt.radius_min:
-                    qp_failed = True  # the back end failed, not the NLP's feasibility
-                    break
+                    if not rejected:
+                        qp_failed = True  # the back end failed, not the NLP's feasibility
+                        break
+                    # the merit had collapsed the radius before the back end gave up
+                    # (measured: PIQP on a window whose pinned exit cannot be reached)
+                    floor = self._boost(boosts, nu_rows, kkt)
+                    if floor is None:
+                        break
+                    boosts, nu_floor, radius = boosts + 1, floor, opt.radius_init
                 continue
             t_m = time.perf_counter()
             d = res.z[: self.structure.n_d]
@@ -514,6 +529,14 @@ class SQPSolver:
             record["accepted"] = bool(accepted)
             history.append(record)
             self._emit(record)
+            rejected = not accepted
+            if float(nu_rows.max()) < opt.penalty_max or record["elastic"] == 0:
+                stall = None
+            elif stall is None or kkt["primal"] < 0.99 * stall[1]:
+                stall = (it, kkt["primal"])
+            elif it - stall[0] >= INFEASIBLE_STALL_ITER:
+                stalled = True
+                break
             if accepted:
                 w = w_trial
                 lam_o = res.y.reshape(n, lin_.n_o)
@@ -530,19 +553,14 @@ class SQPSolver:
                 radius = 0.25 * max(step_inf, opt.radius_min)
                 need_lin = False
                 if radius < opt.radius_min or step_inf < 1e-14:
-                    if boosts < PENALTY_BOOSTS and kkt["primal"] > opt.acceptable_primal:
-                        # an infeasible point where the merit cannot fall: a minimiser
-                        # of f + nu*violation for this nu, not yet evidence that the
-                        # rows cannot be met; weigh the violation more and go on
-                        boosts += 1
-                        nu_floor = min(10.0 * float(nu_rows.max()), opt.penalty_max)
-                        radius = opt.radius_init
-                        continue
-                    break
+                    floor = self._boost(boosts, nu_rows, kkt)
+                    if floor is None:
+                        break
+                    boosts, nu_floor, radius = boosts + 1, floor, opt.radius_init
         else:  # pragma: no cover - loop always breaks
             pass
         if status != "optimal":
-            status = self._final_status(kkt, radius, qp_failed, local_step)
+            status = self._final_status(kkt, radius, qp_failed, local_step, stalled=stalled)
         lam_g = np.zeros((n, ngs))
         if lin is not None:
             lam_g[:, lin_.loc_r] = lin.lam_local
@@ -649,15 +667,36 @@ class SQPSolver:
         viol_t = float(np.max(self._violation(g_t), initial=0.0))
         return viol_t <= max(opt.max_violation_f_step, kkt["primal"])
 
+    def _boost(self, boosts: int, nu_rows: np.ndarray, kkt: dict[str, float]) -> float | None:
+        """The raised floor of the l1 weights when the trust region has collapsed at
+        an infeasible point, or None when the solve is to end there.
+
+        Such a point minimises f + nu*violation for this nu, which is not yet
+        evidence that the rows cannot be met: the violation is weighed ten times
+        more (at most ``PENALTY_BOOSTS`` times) and the radius reset.
+        """
+        opt = self.options
+        if boosts < PENALTY_BOOSTS and kkt["primal"] > opt.acceptable_primal:
+            return min(10.0 * float(nu_rows.max()), opt.penalty_max)
+        return None
+
     def _final_status(
-        self, kkt: dict[str, float], radius: float, qp_failed: bool, local_step: float
+        self,
+        kkt: dict[str, float],
+        radius: float,
+        qp_failed: bool,
+        local_step: float,
+        *,
+        stalled: bool = False,
     ) -> str:
         """Status of a solve that did not reach ``optimal``: ``acceptable`` within the
         looser tolerances; ``failed`` when the QP back end kept failing until the
         trust region collapsed (that says nothing about the NLP: the elastic QP is
         always feasible); ``infeasible`` when the merit could not be reduced any more
         at a point that violates the rows (a minimiser of the l1 merit that is not
-        feasible); else ``max_iterations``.
+        feasible), or when ``stalled``: the violation stopped falling with the l1
+        weights at their cap and the linearised rows unmet (``INFEASIBLE_STALL_ITER``);
+        else ``max_iterations``.
 
         ``local_step`` is the largest entry of the condensed local step (the Newton
         step on the collocation and load-transfer rows), which the trust region does
@@ -676,6 +715,8 @@ class SQPSolver:
             return "acceptable"
         if qp_failed:
             return "failed"
+        if stalled and kkt["primal"] > opt.acceptable_primal:
+            return "infeasible"
         if radius < opt.radius_min:
             if kkt["primal"] > opt.acceptable_primal and local_step <= LOCAL_STEP_NEGLIGIBLE:
                 return "infeasible"
