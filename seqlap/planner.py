@@ -364,13 +364,18 @@ class Planner:
         bad = np.flatnonzero(viol > tol)
         if bad.size == 0:
             return None
-        s_m = self.nlp.s_m
+        runs = _circular_runs(bad, self.nlp.n_intervals)
+        ds = self.nlp.ds_m
+        where = ", ".join(
+            f"s = {a * ds:.1f}-{(b + 1) * ds:.1f} m" + (" (across the start line)" if a > b else "")
+            for a, b in runs[:3]
+        )
+        more = f" and {len(runs) - 3} more stretch(es)" if len(runs) > 3 else ""
         reason = (
             f"the friction update reaches outside the window (s = {win.s_start_m:.1f} m "
             f"over {win.length_m:.1f} m): the current plan, which a window replan keeps "
             "there, no longer satisfies the rows that friction enters (tyre forces, Kamm "
-            f"circles) on {bad.size} interval(s) between "
-            f"s = {s_m[bad[0]]:.1f} m and s = {s_m[bad[-1]]:.1f} m (largest violation "
+            f"circles) on {bad.size} interval(s) at {where}{more} (largest violation "
             f"{viol[bad].max():.3g}); widen the window to cover them or replan the full lap"
         )
         log.info("infeasible: %s", reason)
@@ -482,3 +487,17 @@ class Planner:
             stats=stats,
             vehicle_name=self.vehicle.name,
         )
+
+
+def _circular_runs(indices: np.ndarray, n: int) -> list[tuple[int, int]]:
+    """Runs of consecutive interval indices (sorted, in 0..n-1) as (first, last), on a
+    closed lap: a run through the start line is one, its first index above its last."""
+    runs: list[list[int]] = []
+    for i in indices.tolist():
+        if runs and i == runs[-1][1] + 1:
+            runs[-1][1] = i
+        else:
+            runs.append([i, i])
+    if len(runs) > 1 and runs[0][0] == 0 and runs[-1][1] == n - 1:
+        runs[0][0] = runs.pop()[0]
+    return [(a, b) for a, b in runs]

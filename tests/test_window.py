@@ -9,7 +9,7 @@ import pytest
 
 from seqlap.errors import InputError
 from seqlap.friction import CirclePatch, FrictionMap
-from seqlap.planner import Planner
+from seqlap.planner import Planner, _circular_runs
 from seqlap.track import Track
 from seqlap.window import make_window
 
@@ -55,11 +55,12 @@ def test_an_update_beyond_the_window_is_refused_not_stitched(planned) -> None:
     assert "outside the window" in win.stats["reason"]
     assert "widen the window" in win.stats["reason"]
     assert planner.last is first  # not a plan to warm-start from
-    # the reason names where: s of the violated intervals lies around the patch
-    lo, hi = (
-        float(v) for v in re.findall(r"s = ([0-9.]+) m and s = ([0-9.]+) m", win.stats["reason"])[0]
-    )
-    assert lo - 60.0 <= s_patch <= hi + 60.0
+    # the reason names where: one stretch, around the patch
+    stretches = re.findall(r"s = ([0-9.]+)-([0-9.]+) m", win.stats["reason"])
+    assert len(stretches) == 1
+    lo, hi = (float(v) for v in stretches[0])
+    assert lo <= s_patch <= hi
+    assert hi - lo < 100.0
     # a global scaling changes friction everywhere: refused for any window
     planner.friction = FrictionMap.constant(1.0)
     assert planner.replan(0.7, window=(s_patch - 150.0, 350.0)).status == "infeasible"
@@ -83,6 +84,12 @@ def test_a_window_whose_pinned_exit_cannot_be_reached_is_infeasible(planned) -> 
         assert planner.last is first
     # the SQP says so (it crawled to its iteration limit before the stall rule)
     assert statuses == {"sqp": "infeasible", "ipopt": "infeasible"}
+
+
+def test_violated_stretches_are_runs_on_a_closed_lap() -> None:
+    assert _circular_runs(np.array([0, 1, 5, 6, 9]), 10) == [(9, 1), (5, 6)]
+    assert _circular_runs(np.array([3]), 10) == [(3, 3)]
+    assert _circular_runs(np.arange(10), 10) == [(0, 9)]
 
 
 def test_window_needs_a_plan_and_a_sane_length(planned) -> None:
