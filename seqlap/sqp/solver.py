@@ -530,7 +530,11 @@ class SQPSolver:
             history.append(record)
             self._emit(record)
             rejected = not accepted
-            if float(nu_rows.max()) < opt.penalty_max or record["elastic"] == 0:
+            if (
+                float(nu_rows.max()) < opt.penalty_max
+                or record["elastic"] == 0
+                or kkt["primal"] <= opt.acceptable_primal
+            ):
                 stall = None
             elif stall is None or kkt["primal"] < 0.99 * stall[1]:
                 stall = (it, kkt["primal"])
