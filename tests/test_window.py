@@ -27,7 +27,8 @@ def planned():
 
 def test_window_replan_is_feasible_and_only_changes_the_window(planned) -> None:
     planner, first, patch, s_patch = planned
-    planner._last, planner.friction = first, FrictionMap.constant(1.0)
+    planner.adopt(first)
+    planner.friction = FrictionMap.constant(1.0)
     win = planner.replan(patch, window=(s_patch - 150.0, 350.0))
     assert win.status == "optimal"
     assert win.max_violation <= 1e-6  # rows and bounds of the whole lap
@@ -37,7 +38,8 @@ def test_window_replan_is_feasible_and_only_changes_the_window(planned) -> None:
     assert np.allclose(win.n_m[~inside], first.n_m[~inside], atol=1e-9)
     assert np.max(np.abs(win.n_m[inside] - first.n_m[inside])) > 1e-3  # it did replan
     # a full replan can do at least as well (the window is one of its candidates)
-    planner._last, planner.friction = first, FrictionMap.constant(1.0)
+    planner.adopt(first)
+    planner.friction = FrictionMap.constant(1.0)
     full = planner.replan(patch)
     assert full.status == "optimal"
     assert full.lap_time_s <= win.lap_time_s + 1e-6
@@ -46,7 +48,8 @@ def test_window_replan_is_feasible_and_only_changes_the_window(planned) -> None:
 
 def test_an_update_beyond_the_window_is_refused_not_stitched(planned) -> None:
     planner, first, patch, s_patch = planned
-    planner._last, planner.friction = first, FrictionMap.constant(1.0)
+    planner.adopt(first)
+    planner.friction = FrictionMap.constant(1.0)
     # the same patch, but a window that ends 100 m before it: the kept plan there
     # would ask the wet patch for dry grip
     win = planner.replan(patch, window=(s_patch - 450.0, 300.0))
@@ -64,6 +67,13 @@ def test_an_update_beyond_the_window_is_refused_not_stitched(planned) -> None:
     # a global scaling changes friction everywhere: refused for any window
     planner.friction = FrictionMap.constant(1.0)
     assert planner.replan(0.7, window=(s_patch - 150.0, 350.0)).status == "infeasible"
+    # a plan of the planner's own (its friction known): the same refusal, from the
+    # intervals whose friction changed
+    planner.friction = FrictionMap.constant(1.0)
+    inside = planner.replan(patch, window=(s_patch - 150.0, 350.0))
+    assert inside.status == "optimal" and planner.last is inside
+    again = planner.replan(0.7, window=(s_patch - 150.0, 350.0))
+    assert again.status == "infeasible" and "outside the window" in again.stats["reason"]
 
 
 def test_a_window_whose_pinned_exit_cannot_be_reached_is_infeasible(planned) -> None:
@@ -123,7 +133,8 @@ def test_a_planner_needs_a_track_or_its_path() -> None:
 def test_sqp_window_matches_the_ipopt_window(planned) -> None:
     planner, first, patch, s_patch = planned
     window = (s_patch - 150.0, 350.0)
-    planner._last, planner.friction = first, FrictionMap.constant(1.0)
+    planner.adopt(first)
+    planner.friction = FrictionMap.constant(1.0)
     ref = planner.replan(patch, window=window)
     sqp = Planner(planner.track, "devbot", 1.0, solver="sqp")
     sqp.adopt(first)
