@@ -184,10 +184,17 @@ class ActiveSetQP(QPBackend):
         onset's 22 solves in failed rounds and 209 of the oil-spot window's 615
         (1.4 s of 16 s), with the same QPs verified and the same iterates.
 
-        When the changes of a round, all applied at once, make the next round's
-        changes grow (the working set nearly dependent), the rounds go back one round
-        and apply at most one change per interval from then on (``qp.blocks``),
-        before they give up.  Measured on the Berlin wet-apex replan: five changes in
+        When the changes of a round, all applied at once, leave the working set
+        dependent (the next KKT solve inexact), the rounds go back one round and make
+        only its most violated change, and from then on at most one change per
+        interval.  Measured on the Berlin 500 m wet-apex window: the third of its
+        three back-end calls is avoided (19 changes made the set dependent, one
+        change at a time verified in four solves), 0.27 s -> 0.19 s; the oil-spot
+        window 11.2 s -> 9.9 s, the same iterates; the full-lap replans the same
+        back-end calls.  When a round's changes make the next round's changes grow
+        (the working set nearly dependent), the rounds go back one round and apply
+        at most one change per interval from then on (``qp.blocks``), before they
+        give up.  Measured on the Berlin wet-apex replan: five changes in
         one interval (both force bounds, a Kamm row and two rate rows) turned 10
         changes into 407, then 2,369, with multipliers of 4e10; one change per
         interval verified in three rounds, where the inner back end took 0.34 s.
@@ -211,6 +218,14 @@ class ActiveSetQP(QPBackend):
                     break
                 return d, y, yb, rows, bounds, k + 1
             changed = int(np.sum(new_rows != rows) + np.sum(new_bounds != bounds))
+            if not exact and not careful and self.careful and last is not None and qp.blocks > 0:
+                # the last round's changes, applied together, left the working set
+                # dependent: go back and make only the most violated of them
+                careful = True
+                self.stats["careful"] += 1
+                rows, bounds = _best_changes(*last[:-1], 1)
+                n_changed = last[-1]
+                continue
             if guess and k == 0 and 0 < qp.blocks < changed:
                 # more changes than intervals at the first round: a flood, not a
                 # correction of the guess (measured on the Berlin replans: every such
