@@ -334,7 +334,8 @@ class CollocationNLP:
 
         Returns:
             ``f`` objective (lap time + regularisation) [s], ``g`` (n_g,) rows,
-            ``dt`` (N,) interval times [s], ``lap_time`` their sum [s], and
+            ``dt`` (N,) interval times [s], ``lap_time`` their sum [s],
+            ``row_violation`` (n_g,) each row's violation of its bounds, and
             ``violation`` (largest row violation, largest bound violation) in the
             rows' and variables' units.
         """
@@ -349,6 +350,7 @@ class CollocationNLP:
             "g": g,
             "dt": dt,
             "lap_time": float(np.sum(dt)),
+            "row_violation": viol_g,
             "violation": (float(np.max(viol_g, initial=0.0)), float(np.max(viol_w, initial=0.0))),
         }
 

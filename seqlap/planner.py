@@ -389,12 +389,7 @@ class Planner:
             f"circles) on {bad.size} interval(s) at {where}{more} (largest violation "
             f"{viol[bad].max():.3g}); widen the window to cover them or replan the full lap"
         )
-        log.info("infeasible: %s", reason)
-        stats = {"reason": reason, "fit_time_s": fit_time_s}
-        stats["total_time_s"] = time.perf_counter() - t_start
-        return self._solution(
-            params, last.w, _NOT_RUN, last.lam_g, stats, self.solver_name, self.qp_name, 0.0
-        )
+        return self._not_run(params, last.w, last.lam_g, reason, fit_time_s, t_start)
 
     def _certainly_infeasible(
         self, params, w0, lam, fit_time_s: float, t_start: float
@@ -411,12 +406,17 @@ class Planner:
             f"({'; '.join(no_grip[:3])}{more}): a wheel there can transmit no force, "
             "so no solver was run"
         )
+        return self._not_run(params, w0, lam, reason, fit_time_s, t_start)
+
+    def _not_run(self, params, w, lam, reason: str, fit_time_s: float, t_start: float) -> Solution:
+        """The ``infeasible`` Solution at ``w`` of a replan that no solver was run for,
+        with ``reason`` in its stats (and the log)."""
         log.info("infeasible: %s", reason)
         stats = {"reason": reason, "fit_time_s": fit_time_s}
         stats["total_time_s"] = time.perf_counter() - t_start
         lam_g = np.zeros(self.nlp.n_g) if lam is None else lam
         return self._solution(
-            params, w0, _NOT_RUN, lam_g, stats, self.solver_name, self.qp_name, 0.0
+            params, w, _NOT_RUN, lam_g, stats, self.solver_name, self.qp_name, 0.0
         )
 
     def _run(self, params, w0, lam, *, fit_time_s: float, t_start: float) -> Solution:

@@ -128,8 +128,7 @@ class Window:
         grip than there is, the stitched lap would violate the new rows there.
         """
         full = self.full
-        g = full.evaluate(w_full, full_params)["g"]
-        viol = np.maximum(np.maximum(full.lbg - g, g - full.ubg), 0.0)
+        viol = full.evaluate(w_full, full_params)["row_violation"]
         per_interval = viol.reshape(full.n_intervals, full.n_g_stage).max(axis=1)
         per_interval[self.blocks[: self.m]] = 0.0
         return per_interval

@@ -25,10 +25,15 @@ def planned():
     return planner, first, patch, float(track.s_m[k])
 
 
-def test_window_replan_is_feasible_and_only_changes_the_window(planned) -> None:
-    planner, first, patch, s_patch = planned
+def _back_to(planner: Planner, first) -> None:
+    """The planner's plan and map as they were after the first solve (mu = 1)."""
     planner.adopt(first)
     planner.friction = FrictionMap.constant(1.0)
+
+
+def test_window_replan_is_feasible_and_only_changes_the_window(planned) -> None:
+    planner, first, patch, s_patch = planned
+    _back_to(planner, first)
     win = planner.replan(patch, window=(s_patch - 150.0, 350.0))
     assert win.status == "optimal"
     assert win.max_violation <= 1e-6  # rows and bounds of the whole lap
@@ -38,8 +43,7 @@ def test_window_replan_is_feasible_and_only_changes_the_window(planned) -> None:
     assert np.allclose(win.n_m[~inside], first.n_m[~inside], atol=1e-9)
     assert np.max(np.abs(win.n_m[inside] - first.n_m[inside])) > 1e-3  # it did replan
     # a full replan can do at least as well (the window is one of its candidates)
-    planner.adopt(first)
-    planner.friction = FrictionMap.constant(1.0)
+    _back_to(planner, first)
     full = planner.replan(patch)
     assert full.status == "optimal"
     assert full.lap_time_s <= win.lap_time_s + 1e-6
@@ -48,8 +52,7 @@ def test_window_replan_is_feasible_and_only_changes_the_window(planned) -> None:
 
 def test_an_update_beyond_the_window_is_refused_not_stitched(planned) -> None:
     planner, first, patch, s_patch = planned
-    planner.adopt(first)
-    planner.friction = FrictionMap.constant(1.0)
+    _back_to(planner, first)
     # the same patch, but a window that ends 100 m before it: the kept plan there
     # would ask the wet patch for dry grip
     win = planner.replan(patch, window=(s_patch - 450.0, 300.0))
@@ -86,8 +89,7 @@ def test_a_window_whose_pinned_exit_cannot_be_reached_is_infeasible(planned) -> 
     window = (float(ipopt.track.s_m[k]) - 150.0, 195.0)
     statuses = {}
     for planner in (sqp, ipopt):
-        planner.adopt(first)
-        planner.friction = FrictionMap.constant(1.0)
+        _back_to(planner, first)
         sol = planner.replan(patch, window=window)
         statuses[planner.solver_name] = sol.status
         assert sol.max_violation > 1e-2
@@ -133,8 +135,7 @@ def test_a_planner_needs_a_track_or_its_path() -> None:
 def test_sqp_window_matches_the_ipopt_window(planned) -> None:
     planner, first, patch, s_patch = planned
     window = (s_patch - 150.0, 350.0)
-    planner.adopt(first)
-    planner.friction = FrictionMap.constant(1.0)
+    _back_to(planner, first)
     ref = planner.replan(patch, window=window)
     sqp = Planner(planner.track, "devbot", 1.0, solver="sqp")
     sqp.adopt(first)
