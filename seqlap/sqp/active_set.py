@@ -31,29 +31,29 @@ with a unit diagonal, so the factorisation's symbolic analysis is reused.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import numpy as np
 import qdldl
 import scipy.sparse as sp
 
+from seqlap.sqp import states as st
 from seqlap.sqp.backends import QPBackend, QPResult
+from seqlap.sqp.local_qp import local_solve, stretches
 from seqlap.sqp.qp import QP, SymmetricUpper, sym_matvec
-
-# row states
-_INACTIVE, _LOWER, _UPPER, _EQUAL, _ELASTIC_LO, _ELASTIC_HI = range(6)
-_HELD = (_LOWER, _UPPER, _EQUAL)  # rows held at a bound
-# bound states of the step
-_FREE, _AT_LB, _AT_UB = range(3)
-
-
-def _held(rows: np.ndarray) -> np.ndarray:
-    """Mask of the rows held at a bound (the active rows of the linear system)."""
-    return np.isin(rows, _HELD)
 
 
 def _bound_tol(tol: float, b: np.ndarray) -> np.ndarray:
     """Tolerance tol * max(1, |b|) for bounds b (infinite bounds count as 0)."""
     return tol * np.maximum(1.0, np.abs(np.where(np.isfinite(b), b, 0.0)))
+
+
+#: With local QPs, a remembered set whose first round proposes more changes than
+#: this goes to the local QP at once.  Measured on the Berlin replans (oil spot, rain
+#: onset, wet apex; 40 QPs): of the sets whose first round proposed up to 10 changes
+#: 8 of 9 verified within 6 rounds, of those with more than 10 one of 31 (17
+#: changes, 3 rounds); each failed round costs a factorisation (10-15 ms).
+LOCAL_AFTER = 16
 
 
 class ActiveSetQP(QPBackend):
@@ -72,9 +72,15 @@ class ActiveSetQP(QPBackend):
             solution is refined against the unregularised system.
         careful: when the rounds diverge, go back a round and apply at most one
             change per interval (see :meth:`_rounds`) before falling back.
+        local: makes a back end for the local QPs of :mod:`seqlap.sqp.local_qp`
+            (a new pattern each time): when the rounds from a remembered set do not
+            settle, the QP is solved on the stretches where their first round
+            proposed changes, the rest of the lap kept at the guess and condensed
+            out, before the inner back end is called on the whole QP.  None: no
+            local QPs.
 
-    ``stats`` counts QPs solved by the warm active set, by later rounds, by the
-    inner back end, and polished inner solutions; ``careful`` counts the rounds'
+    ``stats`` counts QPs solved by the warm active set, by later rounds, by a local
+    QP, by the inner back end, and polished inner solutions; ``careful`` counts the rounds'
     retreats to one change per interval (see :meth:`_rounds`).
     """
 
@@ -86,8 +92,10 @@ class ActiveSetQP(QPBackend):
         tol_dual: float = 1e-7,
         delta: float = 1e-10,
         careful: bool = True,
+        local: Callable[[], QPBackend] | None = None,
     ):
         self.inner = inner
+        self.local = local
         self.name = f"{inner.name}+active-set"
         self.max_rounds = int(max_rounds)
         self.tol_primal, self.tol_dual = float(tol_primal), float(tol_dual)
@@ -97,7 +105,10 @@ class ActiveSetQP(QPBackend):
         self._rows: np.ndarray | None = None
         self._bounds: np.ndarray | None = None
         self._seed: np.ndarray | None = None
-        self.stats = {"warm": 0, "rounds": 0, "inner": 0, "polished": 0, "careful": 0}
+        self.stats = {
+            "warm": 0, "rounds": 0, "local": 0, "inner": 0, "polished": 0, "careful": 0,
+        }  # fmt: skip
+        self._first: tuple | None = None  # the first round's (rows, bounds, changed blocks)
 
     def forget(self) -> None:
         """Drop the remembered active set (the next QP starts from the inner solver)."""
@@ -126,18 +137,25 @@ class ActiveSetQP(QPBackend):
             rows, self._bounds = lay.classify(qp, no_step, self._seed, no_step)
             # a row violated at no step is to be met by the step: held, not elastic
             eq = qp.equality_rows
-            rows = np.where(rows == _ELASTIC_LO, np.where(eq, _EQUAL, _LOWER), rows)
-            self._rows = np.where(rows == _ELASTIC_HI, np.where(eq, _EQUAL, _UPPER), rows)
+            rows = np.where(rows == st.ELASTIC_LO, np.where(eq, st.EQUAL, st.LOWER), rows)
+            self._rows = np.where(rows == st.ELASTIC_HI, np.where(eq, st.EQUAL, st.UPPER), rows)
         elif z0 is not None and y0 is not None and self._rows is None:
             self._rows, self._bounds = lay.classify(qp, z0[: qp.n_d], y0, _bound_duals(qp, z0, y0))
         self._seed = None
         n_lin = 0
         if self._rows is not None:
+            self._first = None
             out = self._rounds(qp, self._rows, self._bounds)
             n_lin += out[-1]
             if out[0] is not None:
                 self.stats["warm" if out[-1] == 1 else "rounds"] += 1
                 return self._result(qp, out, n_lin, t0)
+            if self.local is not None and self._first is not None:
+                out, n_local = self._local(qp, *self._first)
+                n_lin += n_local
+                if out is not None:
+                    self.stats["local"] += 1
+                    return self._result(qp, out, n_lin, t0)
         res = self.inner.solve(qp, z0, y0)
         self.stats["inner"] += 1
         if res.status not in ("solved", "inaccurate", "max_iterations"):
@@ -162,14 +180,42 @@ class ActiveSetQP(QPBackend):
             time.perf_counter() - t0,
         )  # fmt: skip
 
+    def _local(self, qp: QP, rows: np.ndarray, bounds: np.ndarray, blocks: np.ndarray):
+        """The QP solved on the stretches around ``blocks`` with the guess (rows,
+        bounds) kept elsewhere (:func:`seqlap.sqp.local_qp.local_solve`), then
+        verified on the whole QP by the rounds: (rounds' result or None, KKT
+        solves).  When those rounds do not verify, the stretches grow by the
+        intervals where their first round proposed changes, once.
+
+        Measured on the 25 QPs of the Berlin oil-spot replan whose remembered set did
+        not verify: 21 verified after one local QP (stretches of 27-169 of the 776
+        intervals) and two more rounds, the same QP objective as PIQP's to 5e-9; a
+        local QP took 50-150 ms where PIQP took 150-290 ms on the whole QP.
+        """
+        win = stretches(blocks, qp.blocks)
+        n_lin = 0
+        for _ in range(2):
+            found = local_solve(self._layout, qp, rows, bounds, win, self.local(), self.delta)
+            if found is None:
+                return None, n_lin
+            self._first = None
+            out = self._rounds(qp, *found, guess=False)
+            n_lin += out[-1]
+            if out[0] is not None:
+                return out, n_lin
+            if self._first is None:
+                return None, n_lin
+            win = win | stretches(self._first[2], qp.blocks)
+        return None, n_lin
+
     def _result(self, qp: QP, out, iterations: int, t0: float) -> QPResult:
         d, y, yb, rows, bounds, _ = out
         # multipliers within the tolerance of the wrong sign are zero
-        y = np.where(rows == _LOWER, np.minimum(y, 0.0), y)
-        y = np.where(rows == _UPPER, np.maximum(y, 0.0), y)
+        y = np.where(rows == st.LOWER, np.minimum(y, 0.0), y)
+        y = np.where(rows == st.UPPER, np.maximum(y, 0.0), y)
         pinned = qp.lb[: qp.n_d] == qp.ub[: qp.n_d]
-        yb = np.where((bounds == _AT_LB) & ~pinned, np.minimum(yb, 0.0), yb)
-        yb = np.where(bounds == _AT_UB, np.maximum(yb, 0.0), yb)
+        yb = np.where((bounds == st.AT_LB) & ~pinned, np.minimum(yb, 0.0), yb)
+        yb = np.where(bounds == st.AT_UB, np.maximum(yb, 0.0), yb)
         self._rows, self._bounds = rows, bounds
         z, y_bounds = self._layout.full_solution(qp, d, y, yb)
         return QPResult("solved", z, y, y_bounds, iterations, time.perf_counter() - t0)
@@ -213,6 +259,14 @@ class ActiveSetQP(QPBackend):
             new_rows, new_bounds, row_score, bound_score = lay.update(
                 qp, d, y, yb, rows, bounds, self.tol_primal, self.tol_dual
             )
+            if k == 0 and qp.blocks > 0:
+                blocks = np.concatenate(
+                    [
+                        np.flatnonzero(new_rows != rows) // (rows.size // qp.blocks),
+                        np.flatnonzero(new_bounds != bounds) // (bounds.size // qp.blocks),
+                    ]
+                )
+                self._first = (rows, bounds, blocks)
             if np.array_equal(new_rows, rows) and np.array_equal(new_bounds, bounds):
                 if not exact:
                     break
@@ -226,6 +280,9 @@ class ActiveSetQP(QPBackend):
                 rows, bounds = _best_changes(*last[:-1], 1)
                 n_changed = last[-1]
                 continue
+            if guess and k == 0 and self.local is not None and changed > LOCAL_AFTER:
+                # many changes: the rounds rarely settle, the local QP usually does
+                break
             if guess and k == 0 and 0 < qp.blocks < changed:
                 # more changes than intervals at the first round: a flood, not a
                 # correction of the guess (measured on the Berlin replans: every such
@@ -344,6 +401,7 @@ class _KKTLayout:
         )
         self.dim = dim
         self._solver = None
+        self._K0: SymmetricUpper | None = None
         self._last_view: _StepView | None = None
 
     def fits(self, qp: QP) -> bool:
@@ -369,45 +427,84 @@ class _KKTLayout:
         incompatible targets): the regularised solution then still points the
         next round the way (its large multipliers turn such rows elastic).  None
         when the factorisation fails."""
-        nd, m = self.n_d, self.m
-        free = bounds == _FREE
-        d_fix = np.where(bounds == _AT_LB, qp.lb[:nd], np.where(bounds == _AT_UB, qp.ub[:nd], 0.0))
+        nd = self.n_d
+        d_fix = self.fixed_values(qp, bounds)
+        system = self.factor(qp, rows, bounds, delta, d_fix)
+        if system is None:
+            return None
+        rows, free, active, y_fix = system
         v = self._view(qp)
-        A_d = v.A_d
-        rows = self._settle_fixed_rows(qp, rows, free, v, d_fix)
-        active = _held(rows)
-        y_fix = np.zeros(m)
-        y_fix[rows == _ELASTIC_LO] = -qp.c[nd + self.slack_lo[rows == _ELASTIC_LO]]
-        y_fix[rows == _ELASTIC_HI] = qp.c[nd + self.slack_hi[rows == _ELASTIC_HI]]
-        target = np.where(rows == _LOWER, qp.l, qp.u)
+        target = np.where(rows == st.LOWER, qp.l, qp.u)
         target = np.where(active, target, 0.0)
         # right-hand side of the reduced system
         rhs_top = -qp.c[:nd] - v.P_d @ d_fix - v.A_dT @ y_fix
         rhs_top = np.where(free, rhs_top, d_fix)
-        rhs_bot = np.where(active, target - A_d @ d_fix, -y_fix)
-        rhs = np.concatenate([rhs_top, rhs_bot])
-        # matrix values on the fixed pattern
+        rhs_bot = np.where(active, target - v.A_d @ d_fix, -y_fix)
+        out = self.solve_factored(np.concatenate([rhs_top, rhs_bot]))
+        if out is None:
+            return None
+        x, exact = out
+        d, y = x[:nd], x[nd:]
+        y = np.where(active, y, y_fix)
+        yb = -(v.P_d @ d + qp.c[:nd] + v.A_dT @ y)
+        yb = np.where(free, 0.0, yb)
+        return d, y, yb, rows, exact
+
+    @staticmethod
+    def fixed_values(qp: QP, bounds: np.ndarray) -> np.ndarray:
+        """(n_d,) the values of the variables at a bound (0 for the free ones)."""
+        nd = bounds.size
+        return np.select([bounds == st.AT_LB, bounds == st.AT_UB], [qp.lb[:nd], qp.ub[:nd]], 0.0)
+
+    def matrix(self, qp: QP, rows: np.ndarray, bounds: np.ndarray, delta: float, d_fix):
+        """The KKT matrix on (rows, bounds), regularised by ``delta`` on the multiplier
+        block (upper triangle, CSC, on the fixed pattern), with the settled rows,
+        the free and active masks and the fixed multipliers of the elastic rows."""
+        nd = self.n_d
+        free = bounds == st.FREE
+        v = self._view(qp)
+        rows = self._settle_fixed_rows(qp, rows, free, v, d_fix)
+        active = st.held(rows)
+        y_fix = np.zeros(self.m)
+        y_fix[rows == st.ELASTIC_LO] = -qp.c[nd + self.slack_lo[rows == st.ELASTIC_LO]]
+        y_fix[rows == st.ELASTIC_HI] = qp.c[nd + self.slack_hi[rows == st.ELASTIC_HI]]
         pv = v.P_upper.data * (free[self.pr] & free[self.pc])
-        av = A_d.data * (active[self.ar] & free[self.ac])
+        av = v.A_d.data * (active[self.ar] & free[self.ac])
         diag = np.concatenate([np.where(free, 0.0, 1.0), np.where(active, -delta, -1.0)])
         vals = np.concatenate([pv, av, diag])
         data = np.bincount(self.entry_pos, weights=vals, minlength=self.n_kkt)
         K = sp.csc_matrix((data, self.indices, self.indptr), shape=(self.dim, self.dim))
+        return K, rows, free, active, y_fix
+
+    def factor(self, qp: QP, rows: np.ndarray, bounds: np.ndarray, delta: float, d_fix):
+        """Factorise the KKT matrix of :meth:`matrix`: (settled rows, free mask, active
+        mask, fixed multipliers of the elastic rows), or None when the
+        factorisation fails.  Later :meth:`solve_factored` calls solve with it."""
+        K, rows, free, active, y_fix = self.matrix(qp, rows, bounds, delta, d_fix)
         try:
             if self._solver is None:
                 self._solver = qdldl.Solver(K, upper=True)
             else:
                 self._solver.update(K, upper=True)
+        except (ValueError, RuntimeError):
+            return None
+        # the unregularised matrix, to refine against
+        data = K.data.copy()
+        data[self.diag_bot] = np.where(active, 0.0, -1.0)
+        self._K0 = SymmetricUpper(
+            sp.csc_matrix((data, self.indices, self.indptr), shape=(self.dim, self.dim))
+        )
+        return rows, free, active, y_fix
+
+    def solve_factored(self, rhs: np.ndarray):
+        """(x, exact) of the system last factorised by :meth:`factor`, refined against
+        the unregularised matrix; ``exact``: residual within 1e-9 of max(1, |rhs|).
+        None when the solution is not finite."""
+        try:
             x = self._solver.solve(rhs)
-            # refine against the unregularised matrix
-            data0 = data.copy()
-            data0[self.diag_bot] = np.where(active, 0.0, -1.0)
-            K0 = SymmetricUpper(
-                sp.csc_matrix((data0, self.indices, self.indptr), shape=(self.dim, self.dim))
-            )
             scale = max(1.0, float(np.max(np.abs(rhs))))
             for _ in range(4):
-                r = rhs - K0 @ x
+                r = rhs - self._K0 @ x
                 res = float(np.max(np.abs(r)))
                 if not np.isfinite(res) or res <= 1e-12 * scale:
                     break
@@ -416,18 +513,13 @@ class _KKTLayout:
             return None
         if not np.all(np.isfinite(x)):
             return None
-        exact = res <= 1e-9 * scale
-        d, y = x[:nd], x[nd:]
-        y = np.where(active, y, y_fix)
-        yb = -(v.P_d @ d + qp.c[:nd] + v.A_dT @ y)
-        yb = np.where(free, 0.0, yb)
-        return d, y, yb, rows, exact
+        return x, res <= 1e-9 * scale
 
     def _settle_fixed_rows(self, qp: QP, rows, free, v: _StepView, d_fix):
         """Rows guessed active whose variables are all fixed cannot be held at their
         bound (the system would be singular): inactive when the fixed values satisfy
         them, elastic (or inactive without a slack) when not."""
-        act = _held(rows)
+        act = st.held(rows)
         n_free = v.A_abs @ free.astype(float)
         stuck = act & (n_free == 0)
         if not stuck.any():
@@ -436,9 +528,9 @@ class _KKTLayout:
         r = v.A_d @ d_fix
         below = stuck & (r < qp.l) & (self.slack_lo >= 0)
         above = stuck & (r > qp.u) & (self.slack_hi >= 0)
-        rows[stuck] = _INACTIVE
-        rows[below] = _ELASTIC_LO
-        rows[above] = _ELASTIC_HI
+        rows[stuck] = st.INACTIVE
+        rows[below] = st.ELASTIC_LO
+        rows[above] = st.ELASTIC_HI
         return rows
 
     # ---- active sets ----------------------------------------------------------------------
@@ -453,20 +545,20 @@ class _KKTLayout:
         above = r > qp.u + su
         at_lo = np.isfinite(qp.l) & ((y < -tol) | (np.abs(r - qp.l) <= sl))
         at_hi = np.isfinite(qp.u) & ((y > tol) | (np.abs(r - qp.u) <= su))
-        rows = np.full(self.m, _INACTIVE)
-        rows[at_lo] = _LOWER
-        rows[at_hi & ~at_lo] = _UPPER
-        rows[at_hi & at_lo] = np.where(y[at_hi & at_lo] > 0, _UPPER, _LOWER)
-        rows[eq] = _EQUAL
-        rows[below & (self.slack_lo >= 0)] = _ELASTIC_LO
-        rows[above & (self.slack_hi >= 0)] = _ELASTIC_HI
+        rows = np.full(self.m, st.INACTIVE)
+        rows[at_lo] = st.LOWER
+        rows[at_hi & ~at_lo] = st.UPPER
+        rows[at_hi & at_lo] = np.where(y[at_hi & at_lo] > 0, st.UPPER, st.LOWER)
+        rows[eq] = st.EQUAL
+        rows[below & (self.slack_lo >= 0)] = st.ELASTIC_LO
+        rows[above & (self.slack_hi >= 0)] = st.ELASTIC_HI
         lb, ub = qp.lb[:nd], qp.ub[:nd]
         bl = np.isfinite(lb) & ((yb < -tol) | (d - lb <= _bound_tol(tol, lb)))
         bu = np.isfinite(ub) & ((yb > tol) | (ub - d <= _bound_tol(tol, ub)))
-        bounds = np.full(nd, _FREE)
-        bounds[bl] = _AT_LB
-        bounds[bu & ~bl] = _AT_UB
-        bounds[lb == ub] = _AT_LB  # pinned (a window's ends): fixed, either sign
+        bounds = np.full(nd, st.FREE)
+        bounds[bl] = st.AT_LB
+        bounds[bu & ~bl] = st.AT_UB
+        bounds[lb == ub] = st.AT_LB  # pinned (a window's ends): fixed, either sign
         return rows, bounds
 
     def update(self, qp: QP, d, y, yb, rows, bounds, tol: float, tol_dual: float):
@@ -482,40 +574,40 @@ class _KKTLayout:
         tol_lo = tol_dual * np.maximum(1.0, np.where(np.isfinite(nu_lo), nu_lo, 1.0))
         tol_hi = tol_dual * np.maximum(1.0, np.where(np.isfinite(nu_hi), nu_hi, 1.0))
         new = rows.copy()
-        s = rows == _INACTIVE
-        new[s & (r > u + su)] = _UPPER
-        new[s & (r < l - sl)] = _LOWER
-        s = rows == _UPPER
-        new[s & (y < -tol_hi)] = _INACTIVE
-        new[s & (y > nu_hi + tol_hi)] = _ELASTIC_HI
-        s = rows == _LOWER
-        new[s & (y > tol_lo)] = _INACTIVE
-        new[s & (y < -nu_lo - tol_lo)] = _ELASTIC_LO
-        s = rows == _EQUAL
-        new[s & (y > nu_hi + tol_hi)] = _ELASTIC_HI
-        new[s & (y < -nu_lo - tol_lo)] = _ELASTIC_LO
+        s = rows == st.INACTIVE
+        new[s & (r > u + su)] = st.UPPER
+        new[s & (r < l - sl)] = st.LOWER
+        s = rows == st.UPPER
+        new[s & (y < -tol_hi)] = st.INACTIVE
+        new[s & (y > nu_hi + tol_hi)] = st.ELASTIC_HI
+        s = rows == st.LOWER
+        new[s & (y > tol_lo)] = st.INACTIVE
+        new[s & (y < -nu_lo - tol_lo)] = st.ELASTIC_LO
+        s = rows == st.EQUAL
+        new[s & (y > nu_hi + tol_hi)] = st.ELASTIC_HI
+        new[s & (y < -nu_lo - tol_lo)] = st.ELASTIC_LO
         eq = qp.equality_rows
-        back = np.where(eq, _EQUAL, _UPPER)
-        s = (rows == _ELASTIC_HI) & (r < u - su)
+        back = np.where(eq, st.EQUAL, st.UPPER)
+        s = (rows == st.ELASTIC_HI) & (r < u - su)
         new[s] = back[s]
-        back = np.where(eq, _EQUAL, _LOWER)
-        s = (rows == _ELASTIC_LO) & (r > l + sl)
+        back = np.where(eq, st.EQUAL, st.LOWER)
+        s = (rows == st.ELASTIC_LO) & (r > l + sl)
         new[s] = back[s]
         lb, ub = qp.lb[:nd], qp.ub[:nd]
         slb, sub = _bound_tol(tol, lb), _bound_tol(tol, ub)
         nb = bounds.copy()
-        f = bounds == _FREE
-        nb[f & (d > ub + sub)] = _AT_UB
-        nb[f & (d < lb - slb)] = _AT_LB
+        f = bounds == st.FREE
+        nb[f & (d > ub + sub)] = st.AT_UB
+        nb[f & (d < lb - slb)] = st.AT_LB
         tol_b = tol_dual * max(1.0, float(np.max(np.abs(qp.c[:nd]), initial=0.0)))
-        nb[(bounds == _AT_UB) & (yb < -tol_b)] = _FREE
-        nb[(bounds == _AT_LB) & (yb > tol_b)] = _FREE
-        nb[lb == ub] = _AT_LB
+        nb[(bounds == st.AT_UB) & (yb < -tol_b)] = st.FREE
+        nb[(bounds == st.AT_LB) & (yb > tol_b)] = st.FREE
+        nb[lb == ub] = st.AT_LB
         # how strongly each state is violated (for choosing one change in a cycle)
         prim = np.maximum(np.maximum(l - r, r - u), 0.0)
-        back_in = np.where(rows == _ELASTIC_HI, u - r, np.where(rows == _ELASTIC_LO, r - l, 0.0))
+        back_in = np.select([rows == st.ELASTIC_HI, rows == st.ELASTIC_LO], [u - r, r - l], 0.0)
         dual = np.select(
-            [rows == _UPPER, rows == _LOWER, rows == _EQUAL],
+            [rows == st.UPPER, rows == st.LOWER, rows == st.EQUAL],
             [
                 np.maximum(-y, y - nu_hi),
                 np.maximum(y, -y - nu_lo),
@@ -523,9 +615,9 @@ class _KKTLayout:
             ],
             0.0,
         )
-        row_score = np.where(rows == _INACTIVE, prim, np.maximum(dual, back_in))
+        row_score = np.where(rows == st.INACTIVE, prim, np.maximum(dual, back_in))
         bound_score = np.select(
-            [bounds == _FREE, bounds == _AT_UB, bounds == _AT_LB],
+            [bounds == st.FREE, bounds == st.AT_UB, bounds == st.AT_LB],
             [np.maximum(d - ub, lb - d), -yb, yb],
             0.0,
         )

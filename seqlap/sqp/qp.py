@@ -33,7 +33,9 @@ class SymmetricUpper:
         self._diag = upper.diagonal()
 
     def __matmul__(self, z: np.ndarray) -> np.ndarray:
-        return self._upper @ z + self._lower @ z - self._diag * z
+        """The product with a vector (n,) or with the columns of a matrix (n, k)."""
+        diag = self._diag if z.ndim == 1 else self._diag[:, None]
+        return self._upper @ z + self._lower @ z - diag * z
 
 
 def sym_matvec(P_upper: sp.spmatrix, z: np.ndarray) -> np.ndarray:

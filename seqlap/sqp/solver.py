@@ -144,6 +144,10 @@ class SQPOptions:
         active_set: solve each QP first on the last QP's active set (one sparse
             LDL', verified; :mod:`seqlap.sqp.active_set`), the back end only when
             that guess does not verify within a few active-set rounds.
+        local_qp: with ``active_set``, a QP whose remembered set does not verify is
+            first solved on the stretches where the set is wrong, the rest of the
+            lap condensed out (:mod:`seqlap.sqp.local_qp`), before the back end
+            gets the whole QP.
         qp_settings: options passed to the QP back end.
         callback: called with each iteration's log record (a dict).
     """
@@ -171,6 +175,7 @@ class SQPOptions:
     penalty_decrease: bool = True
     penalty_per_row: bool = True
     active_set: bool = True
+    local_qp: bool = True
     max_violation_f_step: float = 1e-2
     damp_local_step: bool = True
     qp_settings: dict[str, Any] = field(default_factory=dict)
@@ -196,7 +201,9 @@ class SQPResult:
             assembly, without their QP solves).
         qp_layer: with ``active_set``, how this solve's QPs were solved: ``warm``
             (the remembered active set verified at once), ``rounds`` (after
-            active-set rounds), ``inner`` (the back end was called), ``polished``
+            active-set rounds), ``local`` (by a QP on the stretches where the
+            remembered set was wrong, :mod:`seqlap.sqp.local_qp`), ``inner`` (the
+            back end was called on the whole QP), ``polished``
             (the back end's solution made exact on its active set), ``careful``
             (the rounds' retreats to one change per interval); with ``qp_rescue``,
             ``rescued`` (QPs handed to the rescue back end).
@@ -263,7 +270,10 @@ class SQPSolver:
                 self.backend, make_backend(rescue, QP_DEFAULTS.get(rescue, {}))
             )
         if self.options.active_set:
-            self.backend = ActiveSetQP(self.backend)
+            local = None
+            if self.options.local_qp:
+                local = lambda: make_backend(self.options.qp, settings)  # noqa: E731
+            self.backend = ActiveSetQP(self.backend, local=local)
         self._last_rho = 0.0
         self.build_time_s = time.perf_counter() - t0
 
