@@ -39,7 +39,7 @@ import scipy.sparse as sp
 
 from seqlap.sqp import states as st
 from seqlap.sqp.backends import QPBackend, QPResult
-from seqlap.sqp.local_qp import local_solve, stretches
+from seqlap.sqp.local_qp import MAX_SHARE, local_solve, stretches
 from seqlap.sqp.qp import QP, SymmetricUpper, sym_matvec
 
 
@@ -49,7 +49,8 @@ def _bound_tol(tol: float, b: np.ndarray) -> np.ndarray:
 
 
 #: With local QPs, a remembered set whose first round proposes more changes than
-#: this goes to the local QP at once.  Measured on the Berlin replans (oil spot, rain
+#: this goes to the local QP at once (unless their stretches cover more than
+#: ``MAX_SHARE`` of the lap: then the rounds go on).  Measured on the Berlin replans (oil spot, rain
 #: onset, wet apex; 40 QPs): of the sets whose first round proposed up to 10 changes
 #: 8 of 9 verified within 6 rounds, of those with more than 10 one of 31 (17
 #: changes, 3 rounds); each failed round costs a factorisation (10-15 ms).
@@ -280,7 +281,13 @@ class ActiveSetQP(QPBackend):
                 rows, bounds = _best_changes(*last[:-1], 1)
                 n_changed = last[-1]
                 continue
-            if guess and k == 0 and self.local is not None and changed > LOCAL_AFTER:
+            if (
+                guess
+                and k == 0
+                and self.local is not None
+                and changed > LOCAL_AFTER
+                and stretches(self._first[2], qp.blocks).mean() <= MAX_SHARE
+            ):
                 # many changes: the rounds rarely settle, the local QP usually does
                 break
             if guess and k == 0 and 0 < qp.blocks < changed:
