@@ -9,7 +9,9 @@ bar figure of the times.  Cases:
   solve on the scenario's first friction; then the update arrives and each solver
   replans from that same primal-dual point (``sqp-*`` warm, ``ipopt-warm`` with
   IPOPT's warm-start options and a small initial barrier parameter), and ``ipopt``
-  solves the updated problem cold, the reference for the lap-time difference.
+  solves the updated problem cold, the reference for the lap-time difference;
+  ``sqp-* (own plan)`` replans from the SQP's own cold plan of the first friction
+  instead (what a planner that plans and replans with the SQP does).
 
 Times are medians of ``--repeats`` runs (default 3) of the same solve, measured
 back to back in one process; a replan's time runs from the update's arrival to
@@ -216,18 +218,26 @@ def replan_rows(
             row = Row(case, row_label, status, lap, r.iterations, t, lap - ref)
             rows.append(_quality(row, prob.nlp, w_st, p1, cold.w))
     for name, solver in prob.sqp.items():
+        # the SQP replans from IPOPT's first plan, and from its own (as a planner that
+        # plans with the SQP and replans after each update)
+        own = solver.solve(p0, initial_guess(prob.nlp, p0))
+        starts = {f"sqp-{name}": first, f"sqp-{name} (own plan)": own}
+        for label, start in starts.items():
+            if start.status not in ("optimal", "acceptable"):
+                rows.append(Row(case, f"{label} (first plan)", start.status, float("nan"), 0, 0))
+                continue
 
-        def warm_sqp(s=solver):
-            params = prob.params(before.patched(update))
-            return s.solve(params, first.w, first.lam_g)
+            def warm_sqp(s=solver, start=start):
+                params = prob.params(before.patched(update))
+                return s.solve(params, start.w, start.lam_g)
 
-        def sqp_before(s=solver):
-            s.forget_active_set()  # as window_before
+            def sqp_before(s=solver):
+                s.forget_active_set()  # as window_before
 
-        r, t = _median_run(warm_sqp, repeats, setup=lambda then=sqp_before: fitted_before(then))
-        lap = prob.nlp.lap_time(r.w, p1)
-        row = Row(case, f"sqp-{name}", r.status, lap, r.iterations, t, lap - ref)
-        rows.append(_quality(row, prob.nlp, r.w, p1, cold.w))
+            r, t = _median_run(warm_sqp, repeats, setup=lambda then=sqp_before: fitted_before(then))
+            lap = prob.nlp.lap_time(r.w, p1)
+            row = Row(case, label, r.status, lap, r.iterations, t, lap - ref)
+            rows.append(_quality(row, prob.nlp, r.w, p1, cold.w))
     return rows
 
 
@@ -417,7 +427,8 @@ def main(argv: list[str] | None = None) -> int:
     stem = args.out or stem
     note = (
         f"{what}; SQP back ends {', '.join(backends)}. Replans start from the cold IPOPT "
-        "plan of the first friction; 'vs IPOPT cold' compares with IPOPT solving the "
+        "plan of the first friction ('own plan': from the SQP's own cold plan of it); "
+        "'vs IPOPT cold' compares with IPOPT solving the "
         "same (updated) problem from scratch. Command: python benchmarks/compare.py"
         + (" --quick" if args.quick else "")
     )
