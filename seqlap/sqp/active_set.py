@@ -421,7 +421,7 @@ class _KKTLayout:
         )
 
     # ---- one linear solve ---------------------------------------------------------------
-    def _view(self, qp: QP) -> _StepView:
+    def step_view(self, qp: QP) -> _StepView:
         """The step's parts of ``qp``, built once per QP for all its rounds."""
         if self._last_view is None or self._last_view.qp is not qp:
             self._last_view = _StepView(self, qp)
@@ -440,7 +440,7 @@ class _KKTLayout:
         if system is None:
             return None
         rows, free, active, y_fix = system
-        v = self._view(qp)
+        v = self.step_view(qp)
         target = np.where(rows == st.LOWER, qp.l, qp.u)
         target = np.where(active, target, 0.0)
         # right-hand side of the reduced system
@@ -469,7 +469,7 @@ class _KKTLayout:
         the free and active masks and the fixed multipliers of the elastic rows."""
         nd = self.n_d
         free = bounds == st.FREE
-        v = self._view(qp)
+        v = self.step_view(qp)
         rows = self._settle_fixed_rows(qp, rows, free, v, d_fix)
         active = st.held(rows)
         y_fix = np.zeros(self.m)
@@ -545,7 +545,7 @@ class _KKTLayout:
         """Row and bound states that a solution (d, y, yb) points to."""
         nd = self.n_d
         tol = 1e-7
-        r = self._view(qp).A_d @ d
+        r = self.step_view(qp).A_d @ d
         eq = qp.equality_rows
         sl, su = _bound_tol(tol, qp.l), _bound_tol(tol, qp.u)
         below = r < qp.l - sl
@@ -573,7 +573,7 @@ class _KKTLayout:
         the scores measuring how far each state's condition is violated; unchanged
         states mean (d, y, yb) is the QP's solution."""
         nd = self.n_d
-        r = self._view(qp).A_d @ d
+        r = self.step_view(qp).A_d @ d
         l, u = qp.l, qp.u
         sl, su = _bound_tol(tol, l), _bound_tol(tol, u)
         nu_lo = np.where(self.slack_lo >= 0, qp.c[nd + np.maximum(self.slack_lo, 0)], np.inf)
@@ -633,7 +633,7 @@ class _KKTLayout:
     def full_solution(self, qp: QP, d, y, yb):
         """z = (d, slacks) and the bound duals of all variables (QPResult convention)."""
         nd = self.n_d
-        r = self._view(qp).A_d @ d
+        r = self.step_view(qp).A_d @ d
         n_s = qp.P.shape[0] - nd
         s = np.zeros(n_s)
         lo_i = np.nonzero(self.slack_lo >= 0)[0]

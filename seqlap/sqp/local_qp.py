@@ -10,8 +10,8 @@ active set there, and the whole QP verifies in one or two more KKT solves.
 With the guess's active set fixed outside the stretches, the outside is an
 equality-constrained QP whose solution is an affine function of the few
 *interface* variables that it shares with the stretches (the step at their ends).
-One factorisation of the outside's KKT matrix and one solve per interface variable
-give that function, and the outside's optimal objective becomes a dense quadratic
+One sparse LDL' per chain of the outside (between two stretches) and one solve per
+interface variable give that function, and the outside's optimal objective becomes a dense quadratic
 in the interface variables (a Schur complement).  The local QP is then the
 stretches' own variables, rows and bounds plus that quadratic; the inner back end
 (PIQP) solves it in a fraction of the time of the whole lap's QP.
@@ -133,7 +133,7 @@ def _condense(lay, qp: QP, rows, bounds, win_blocks, delta):
     """The local QP on ``win_blocks`` with the outside condensed (:class:`_Condensed`),
     or (variables, rows) of the outside chains whose system is singular."""
     nd, m, nb = qp.n_d, qp.A.shape[0], qp.blocks
-    v = lay._view(qp)
+    v = lay.step_view(qp)
     A_d = v.A_d.tocsr()
     win_rows = np.repeat(win_blocks, m // nb)
     # the local variables: the stretches' own and those their rows reach; an outside
