@@ -147,7 +147,8 @@ class SQPOptions:
         local_qp: with ``active_set``, a QP whose remembered set does not verify is
             first solved on the stretches where the set is wrong, the rest of the
             lap condensed out (:mod:`seqlap.sqp.local_qp`), before the back end
-            gets the whole QP.
+            gets the whole QP.  Not with ``qp="cvxpy"``: each local QP has a new
+            pattern, and cvxpy would compile a new problem for every one.
         qp_settings: options passed to the QP back end.
         callback: called with each iteration's log record (a dict).
     """
@@ -271,7 +272,7 @@ class SQPSolver:
             )
         if self.options.active_set:
             local = None
-            if self.options.local_qp:
+            if self.options.local_qp and self.options.qp != "cvxpy":
                 local = lambda: make_backend(self.options.qp, settings)  # noqa: E731
             self.backend = ActiveSetQP(self.backend, local=local)
         self._last_rho = 0.0
