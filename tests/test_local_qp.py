@@ -66,9 +66,10 @@ def test_the_condensed_outside_gives_the_whole_qps_step(seed) -> None:
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_a_local_update_is_solved_by_a_local_qp(seed, monkeypatch) -> None:
-    # margins for a 40-interval QP (the defaults are for laps of hundreds)
+    # margins and size for a 40-interval QP (the defaults are for laps of hundreds)
     monkeypatch.setattr(local_qp, "MARGIN_BLOCKS", 2)
     monkeypatch.setattr(local_qp, "MIN_GAP_BLOCKS", 3)
+    monkeypatch.setattr(local_qp, "MIN_BLOCKS", 10)
     qp, rows, bounds = _pair(seed)
     ref = make_backend("clarabel", TIGHT).solve(qp)
     # one round only: the old active set does not verify, the local QP takes over
