@@ -78,8 +78,8 @@ class ActiveSetQP(QPBackend):
             (a new pattern each time): when the rounds from a remembered set do not
             settle, the QP is solved on the stretches where their first round
             proposed changes, the rest of the lap kept at the guess and condensed
-            out, before the inner back end is called on the whole QP (QPs of at
-            least ``local_qp.MIN_BLOCKS`` intervals).  None: no local QPs.
+            out, before the inner back end is called on the whole QP.  None: no
+            local QPs.
 
     ``stats`` counts QPs solved by the warm active set, by later rounds, by a local
     QP, by the inner back end, and polished inner solutions; ``careful`` counts the rounds'
@@ -152,7 +152,7 @@ class ActiveSetQP(QPBackend):
             if out[0] is not None:
                 self.stats["warm" if out[-1] == 1 else "rounds"] += 1
                 return self._result(qp, out, n_lin, t0)
-            if self._local_applies(qp) and self._first is not None:
+            if self.local is not None and self._first is not None:
                 out, n_local = self._local(qp, *self._first)
                 n_lin += n_local
                 if out is not None:
@@ -182,8 +182,9 @@ class ActiveSetQP(QPBackend):
             time.perf_counter() - t0,
         )  # fmt: skip
 
-    def _local_applies(self, qp: QP) -> bool:
-        """Local QPs are on and the QP has enough intervals for them to pay."""
+    def _cut_for_local(self, qp: QP) -> bool:
+        """Local QPs are on and the QP has enough intervals for cutting the rounds
+        short in their favour to pay (``local_qp.MIN_BLOCKS``)."""
         return self.local is not None and qp.blocks >= local_qp.MIN_BLOCKS
 
     def _local(self, qp: QP, rows: np.ndarray, bounds: np.ndarray, blocks: np.ndarray):
@@ -289,7 +290,7 @@ class ActiveSetQP(QPBackend):
             if (
                 guess
                 and k == 0
-                and self._local_applies(qp)
+                and self._cut_for_local(qp)
                 and changed > LOCAL_AFTER
                 and stretches(self._first[2], qp.blocks).mean() <= MAX_SHARE
             ):

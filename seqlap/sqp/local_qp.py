@@ -35,11 +35,12 @@ MARGIN_BLOCKS = 6
 #: guess on such a short chain rarely fits both ends: measured on the Berlin
 #: oil-spot replan, gaps of 1-12 intervals made the outside's system singular).
 MIN_GAP_BLOCKS = 2 * MARGIN_BLOCKS
-#: Fewest intervals a QP needs for local QPs: on a 500 m window (167 intervals at
-#: ds 3 m) PIQP solves the whole QP in about 30 ms, less than a local QP's condensing
-#: and verification, and the window's replan took 0.23 s with local QPs against
-#: 0.19 s without (Berlin wet apex, side by side); on the 776-interval lap a whole
-#: QP takes PIQP 150-290 ms.
+#: Fewest intervals for which a remembered set with many changes goes to the local
+#: QP at once (``active_set.LOCAL_AFTER``); smaller QPs try their rounds first.  On
+#: a 500 m window (167 intervals at ds 3 m) PIQP solves the whole QP in about 30 ms,
+#: and rounds cut short there cost more than they saved: the wet-apex window's
+#: replan took 0.23 s against 0.19 s without local QPs (Berlin, side by side); on
+#: the 776-interval lap a whole QP takes PIQP 150-290 ms.
 MIN_BLOCKS = 300
 #: Largest share of the intervals the stretches may cover (beyond it, the whole QP
 #: goes to the inner back end: the condensing would not pay).
