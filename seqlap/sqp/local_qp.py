@@ -20,6 +20,7 @@ stretches' own variables, rows and bounds plus that quadratic; the inner back en
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import qdldl
@@ -28,6 +29,9 @@ import scipy.sparse as sp
 from seqlap.sqp import states as st
 from seqlap.sqp.backends import QPBackend
 from seqlap.sqp.qp import QP
+
+if TYPE_CHECKING:
+    from seqlap.sqp.active_set import _KKTLayout
 
 #: Intervals added on either side of each interval where the guess is wrong.
 MARGIN_BLOCKS = 6
@@ -70,7 +74,15 @@ def stretches(blocks: np.ndarray, n_blocks: int, margin: int | None = None) -> n
     return np.roll(rolled, start)
 
 
-def local_solve(lay, qp: QP, rows, bounds, win_blocks: np.ndarray, inner: QPBackend, delta: float):
+def local_solve(
+    lay: _KKTLayout,
+    qp: QP,
+    rows: np.ndarray,
+    bounds: np.ndarray,
+    win_blocks: np.ndarray,
+    inner: QPBackend,
+    delta: float,
+) -> tuple[np.ndarray, np.ndarray] | None:
     """Active set of ``qp`` from the guess (rows, bounds) outside ``win_blocks`` and
     the local QP's solution on them: (rows, bounds), or None where the local QP is
     not solved or the stretches would grow beyond ``MAX_SHARE`` of the lap.
@@ -136,7 +148,14 @@ class _Condensed:
     X: np.ndarray
 
 
-def _condense(lay, qp: QP, rows, bounds, win_blocks, delta):
+def _condense(
+    lay: _KKTLayout,
+    qp: QP,
+    rows: np.ndarray,
+    bounds: np.ndarray,
+    win_blocks: np.ndarray,
+    delta: float,
+) -> _Condensed | tuple[np.ndarray, np.ndarray]:
     """The local QP on ``win_blocks`` with the outside condensed (:class:`_Condensed`),
     or (variables, rows) of the outside chains whose system is singular."""
     nd, m, nb = qp.n_d, qp.A.shape[0], qp.blocks
