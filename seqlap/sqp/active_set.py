@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from functools import cached_property
 
 import numpy as np
 import qdldl
@@ -110,7 +111,9 @@ class ActiveSetQP(QPBackend):
         self.stats = {
             "warm": 0, "rounds": 0, "local": 0, "inner": 0, "polished": 0, "careful": 0,
         }  # fmt: skip
-        self._first: tuple | None = None  # the first round's (rows, bounds, changed blocks)
+        # with local QPs: the first round's rows, bounds and the stretches (interval
+        # mask) around its proposed changes
+        self._first: tuple | None = None
 
     def forget(self) -> None:
         """Drop the remembered active set (the next QP starts from the inner solver)."""
@@ -187,8 +190,8 @@ class ActiveSetQP(QPBackend):
         short in their favour to pay (``local_qp.MIN_BLOCKS``)."""
         return self.local is not None and qp.blocks >= local_qp.MIN_BLOCKS
 
-    def _local(self, qp: QP, rows: np.ndarray, bounds: np.ndarray, blocks: np.ndarray):
-        """The QP solved on the stretches around ``blocks`` with the guess (rows,
+    def _local(self, qp: QP, rows: np.ndarray, bounds: np.ndarray, win: np.ndarray):
+        """The QP solved on the stretches ``win`` (interval mask) with the guess (rows,
         bounds) kept elsewhere (:func:`seqlap.sqp.local_qp.local_solve`), then
         verified on the whole QP by the rounds: (rounds' result or None, KKT
         solves).  When those rounds do not verify, the stretches grow by the
@@ -199,7 +202,6 @@ class ActiveSetQP(QPBackend):
         intervals) and two more rounds, the same QP objective as PIQP's to 5e-9; a
         local QP took 50-150 ms where PIQP took 150-290 ms on the whole QP.
         """
-        win = stretches(blocks, qp.blocks)
         n_lin = 0
         for _ in range(2):
             found = local_solve(self._layout, qp, rows, bounds, win, self.local(), self.delta)
@@ -212,7 +214,7 @@ class ActiveSetQP(QPBackend):
                 return out, n_lin
             if self._first is None:
                 return None, n_lin
-            win = win | stretches(self._first[2], qp.blocks)
+            win = win | self._first[2]
         return None, n_lin
 
     def _result(self, qp: QP, out, iterations: int, t0: float) -> QPResult:
@@ -266,14 +268,14 @@ class ActiveSetQP(QPBackend):
             new_rows, new_bounds, row_score, bound_score = lay.update(
                 qp, d, y, yb, rows, bounds, self.tol_primal, self.tol_dual
             )
-            if k == 0 and qp.blocks > 0:
+            if k == 0 and self.local is not None and qp.blocks > 0:
                 blocks = np.concatenate(
                     [
                         np.flatnonzero(new_rows != rows) // (rows.size // qp.blocks),
                         np.flatnonzero(new_bounds != bounds) // (bounds.size // qp.blocks),
                     ]
                 )
-                self._first = (rows, bounds, blocks)
+                self._first = (rows, bounds, stretches(blocks, qp.blocks))
             if np.array_equal(new_rows, rows) and np.array_equal(new_bounds, bounds):
                 if not exact:
                     break
@@ -292,7 +294,7 @@ class ActiveSetQP(QPBackend):
                 and k == 0
                 and self._cut_for_local(qp)
                 and changed > LOCAL_AFTER
-                and stretches(self._first[2], qp.blocks).mean() <= MAX_SHARE
+                and self._first[2].mean() <= MAX_SHARE
             ):
                 # many changes: the rounds rarely settle, the local QP usually does
                 break
@@ -344,7 +346,7 @@ def _best_changes(rows, bounds, new_rows, new_bounds, row_score, bound_score, nb
 class _StepView:
     """The step's columns of one QP's A and P (views of the leading columns), with
     what the rounds need of them prepared once: A_d' and |A_d|, and P_d as a
-    symmetric product."""
+    symmetric product (and, on first use, what the local QPs need)."""
 
     def __init__(self, lay: _KKTLayout, qp: QP):
         self.qp = qp
@@ -357,6 +359,16 @@ class _StepView:
         self.A_abs = abs(self.A_d)
         self.P_upper = sp.csc_matrix((P.data, P.indices, P.indptr[: nd + 1]), shape=(nd, nd))
         self.P_d = SymmetricUpper(self.P_upper)
+
+    @cached_property
+    def A_d_rows(self) -> sp.csr_matrix:
+        """A_d by rows (for the local QPs, prepared on first use)."""
+        return self.A_d.tocsr()
+
+    @cached_property
+    def P_sym(self) -> sp.csc_matrix:
+        """P_upper + P_upper' (the diagonal doubled; for the local QPs' couplings)."""
+        return (self.P_upper + self.P_upper.T).tocsc()
 
 
 def _bound_duals(qp: QP, z: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -501,13 +513,16 @@ class _KKTLayout:
                 self._solver.update(K, upper=True)
         except (ValueError, RuntimeError):
             return None
-        # the unregularised matrix, to refine against
+        self._K0 = SymmetricUpper(self.unregularised(K, active))
+        return rows, free, active, y_fix
+
+    def unregularised(self, K: sp.csc_matrix, active: np.ndarray) -> sp.csc_matrix:
+        """The matrix K of :meth:`matrix` without its regularisation (0 on the held
+        rows' diagonal), to refine solutions against; its own data, the layout's
+        pattern arrays (copy it before changing its pattern)."""
         data = K.data.copy()
         data[self.diag_bot] = np.where(active, 0.0, -1.0)
-        self._K0 = SymmetricUpper(
-            sp.csc_matrix((data, self.indices, self.indptr), shape=(self.dim, self.dim))
-        )
-        return rows, free, active, y_fix
+        return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.dim, self.dim))
 
     def solve_factored(self, rhs: np.ndarray):
         """(x, exact) of the system last factorised by :meth:`factor`, refined against

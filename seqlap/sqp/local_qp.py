@@ -160,7 +160,7 @@ def _condense(
     or (variables, rows) of the outside chains whose system is singular."""
     nd, m, nb = qp.n_d, qp.A.shape[0], qp.blocks
     v = lay.step_view(qp)
-    A_d = v.A_d.tocsr()
+    A_d = v.A_d_rows
     win_rows = np.repeat(win_blocks, m // nb)
     # the local variables: the stretches' own and those their rows reach; an outside
     # row held at its bound that no free outside variable reaches constrains local
@@ -180,7 +180,7 @@ def _condense(
     d_fix = np.where(in_v, 0.0, lay.fixed_values(qp, bounds))
     K, rows_s, free, active, y_fix = lay.matrix(qp, rows_o, bounds_o, delta, d_fix)
     # interface: local variables that outside rows or outside variables reach
-    P_sym = (v.P_upper + v.P_upper.T).tocsc()
+    P_sym = v.P_sym
     touch = np.zeros(nd, dtype=bool)
     touch[np.unique(A_d[~win_rows].indices)] = True
     reach = np.asarray(abs(P_sym) @ (~in_v).astype(float)).ravel() > 0
@@ -192,8 +192,9 @@ def _condense(
     rhs_top = np.where(free, -qp.c[:nd] - v.P_d @ d_fix - v.A_dT @ y_fix, d_fix)
     rhs_bot = np.where(active, target - v.A_d @ d_fix, -y_fix)
     k = iface.size
+    A_iface = v.A_d[:, iface]
     G = sp.diags((~in_v).astype(float)) @ P_sym[:, iface]  # outside rows of P's columns
-    C = sp.diags(active.astype(float)) @ v.A_d[:, iface].tocsc()
+    C = sp.diags(active.astype(float)) @ A_iface
     unit = sp.csc_matrix((np.ones(k), (iface, np.arange(k))), shape=(nd, k))
     B = sp.hstack(
         [
@@ -202,7 +203,7 @@ def _condense(
         ],
         format="csc",
     )
-    x, bad = _solve_by_components(K, lay.diag_bot, active, B)
+    x, bad = _solve_by_components(K, lay.unregularised(K, active), B)
     if bad:
         idx = np.concatenate(bad)
         return idx[idx < nd], idx[idx >= nd] - nd
@@ -212,7 +213,7 @@ def _condense(
     S = G.T @ X + C.T @ x[nd:, 1:]
     S = 0.5 * (S + S.T)
     y_el = np.where(win_rows, 0.0, y_fix)
-    g = G.T @ d0 + C.T @ x[nd:, 0] + v.A_d[:, iface].T @ y_el
+    g = G.T @ d0 + C.T @ x[nd:, 0] + A_iface.T @ y_el
     # the local QP: local variables, the local rows and their slacks, V(p)
     iv = np.flatnonzero(in_v)
     pos = np.full(nd, -1)
@@ -252,21 +253,20 @@ def _condense(
     return _Condensed(local, iv, wr, win_rows, ip, d0, X)
 
 
-def _solve_by_components(K: sp.csc_matrix, diag_bot, active, B: sp.csc_matrix):
+def _solve_by_components(K: sp.csc_matrix, K0: sp.csc_matrix, B: sp.csc_matrix):
     """K^-1 B (dense, dim x B's columns) for the regularised KKT matrix K (upper
     triangle) of the outside, solved on each connected component of K separately
     (the outside falls apart into the chains between the stretches; fixed variables
-    and left-out rows are 1x1 blocks), refined against the unregularised matrix;
-    None when a component's solve is not exact (dependent held rows)."""
+    and left-out rows are 1x1 blocks), refined against the unregularised K0 (upper
+    triangle).  Returns (x, bad): ``bad`` lists the indices of the components whose
+    solve is not exact (dependent held rows, on a chain whose guess does not fit its
+    held ends)."""
     from scipy.sparse.csgraph import connected_components
 
     Kn = K.copy()
     Kn.eliminate_zeros()
     n_comp, label = connected_components(Kn, directed=False)
-    data0 = K.data.copy()
-    data0[diag_bot] = np.where(active, 0.0, -1.0)
-    # copies: eliminate_zeros works in place, and K shares the layout's index arrays
-    K0 = sp.csc_matrix((data0, K.indices.copy(), K.indptr.copy()), shape=K.shape)
+    K0 = K0.copy()  # eliminate_zeros works in place; K0 shares the layout's pattern
     K0.eliminate_zeros()
     Br = B.tocsr()
     x = np.zeros(B.shape)
