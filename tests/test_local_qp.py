@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from test_active_set import NA, NO, _data, _structure
 
-from seqlap.sqp import local_qp
+from seqlap.sqp import active_set, local_qp
 from seqlap.sqp.active_set import ActiveSetQP, _KKTLayout
 from seqlap.sqp.backends import make_backend
 from seqlap.sqp.qp import sym_matvec
@@ -108,3 +108,47 @@ def test_stretches_beyond_the_share_are_left_to_the_back_end() -> None:
     wide[:5] = False
     inner = make_backend("clarabel")
     assert local_qp.local_solve(lay, qp, rows, bounds, wide, inner, 1e-10) is None
+
+
+@pytest.mark.parametrize("share, expected", [(0.05, "inner"), (1.0, "local")])
+def test_changes_over_too_wide_a_share_go_to_the_back_end_after_one_round(
+    share, expected, monkeypatch
+) -> None:
+    """A remembered set whose first round proposes changes on stretches over
+    ``MAX_SHARE`` of the intervals gets neither more rounds nor a local QP: the back
+    end is called after one KKT solve.  Below that share the local QP solves it."""
+    monkeypatch.setattr(local_qp, "MARGIN_BLOCKS", 2)
+    monkeypatch.setattr(local_qp, "MIN_GAP_BLOCKS", 3)
+    monkeypatch.setattr(local_qp, "MIN_BLOCKS", 10)
+    monkeypatch.setattr(local_qp, "MAX_SHARE", share)
+    monkeypatch.setattr(active_set, "MAX_SHARE", share)
+    qp, rows, bounds = _pair(1)
+    asq = ActiveSetQP(
+        make_backend("clarabel", TIGHT), local=lambda: make_backend("clarabel", TIGHT)
+    )
+    asq._layout = _KKTLayout(qp)
+    asq._rows, asq._bounds = rows, bounds
+    solves: list[int] = []
+    at_inner: list[int] = []
+    layout_solve, inner_solve = asq._layout.solve, asq.inner.solve
+
+    def counted(*args, **kwargs):
+        solves.append(1)
+        return layout_solve(*args, **kwargs)
+
+    def inner(*args, **kwargs):
+        at_inner.append(len(solves))
+        return inner_solve(*args, **kwargs)
+
+    asq._layout.solve, asq.inner.solve = counted, inner
+    res = asq.solve(qp)
+    assert res.status == "solved"
+    assert asq.stats[expected] == 1, asq.stats
+    if expected == "inner":
+        assert at_inner == [1] and asq.stats["local"] == 0
+    else:
+        assert at_inner == []
+    ref = make_backend("clarabel", TIGHT).solve(qp)
+    assert abs(_objective(qp, res.z) - _objective(qp, ref.z)) <= 1e-7 * max(
+        1.0, abs(_objective(qp, ref.z))
+    )

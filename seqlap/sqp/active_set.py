@@ -289,6 +289,11 @@ class ActiveSetQP(QPBackend):
                 rows, bounds = _best_changes(*last[:-1], 1)
                 n_changed = last[-1]
                 continue
+            if guess and k == 0 and self._first is not None and self._first[2].mean() > MAX_SHARE:
+                # changes all over the QP, too wide for a local QP: the inner back end
+                # at once (measured on the Berlin replans and their 500 m windows, 42
+                # such QPs: the rounds verified none, in 90 KKT solves)
+                break
             if (
                 guess
                 and k == 0
