@@ -11,7 +11,8 @@ bar figure of the times.  Cases:
   IPOPT's warm-start options and a small initial barrier parameter), and ``ipopt``
   solves the updated problem cold, the reference for the lap-time difference;
   ``sqp-* (own plan)`` replans from the SQP's own cold plan of the first friction
-  instead (what a planner that plans and replans with the SQP does).
+  instead (what a planner that plans and replans with the SQP does), full lap and
+  window.
 
 Times are medians of ``--repeats`` runs (default 3) of the same solve, measured
 back to back in one process; a replan's time runs from the update's arrival to
@@ -181,47 +182,57 @@ def replan_rows(
     lap = prob.nlp.lap_time(res.w, p1)
     row = Row(case, "ipopt-warm", res.status, lap, res.iterations, t, lap - ref)
     rows.append(_quality(row, prob.nlp, res.w, p1, cold.w))
+    # the SQP's own cold plans of the first friction (the 'own plan' rows)
+    owns = {name: s.solve(p0, initial_guess(prob.nlp, p0)) for name, s in prob.sqp.items()}
     centre = _update_location(prob.track, update)
     if centre is not None:
         win = make_window(prob.nlp, centre - WINDOW_LEAD_M, WINDOW_LENGTH_M)
         lam_x = np.asarray(first.lam_x).reshape(prob.nlp.n_intervals, prob.nlp.n_blk)
         ipopt_win = IpoptSolver(win.nlp, compiled=False)
-        solvers = {
-            "ipopt": lambda p, w0, lam0: ipopt_win.solve(p, w0, lam0, lam_x[win.blocks].ravel())
+        # label: (solve, setup, plan the window is cut from)
+        runs = {
+            "ipopt": (
+                lambda p, w0, lam0: ipopt_win.solve(p, w0, lam0, lam_x[win.blocks].ravel()),
+                None,
+                first,
+            )
         }
-        setups = {"ipopt": None}
         for name in prob.sqp:
             sqp_win = SQPSolver(win.nlp, SQPOptions(qp=name, max_iter=prob.sqp_iter))
-            solvers[f"sqp-{name}"] = lambda p, w0, lam0, s=sqp_win: s.solve(p, w0, lam0)
 
             def window_before(s=sqp_win):
                 # an empty active-set layer: the first QP's set is guessed from the
                 # plan's multipliers, the same for every repeat (see the docstring)
                 s.forget_active_set()
 
-            setups[f"sqp-{name}"] = window_before
-        for label, solve in solvers.items():
+            def sqp_solve(p, w0, lam0, s=sqp_win):
+                return s.solve(p, w0, lam0)
 
-            def window_run(solve=solve):
+            runs[f"sqp-{name}"] = (sqp_solve, window_before, first)
+            if owns[name].status in ("optimal", "acceptable"):
+                runs[f"sqp-{name} (own plan)"] = (sqp_solve, window_before, owns[name])
+        for label, (solve, then, plan) in runs.items():
+
+            def window_run(solve=solve, plan=plan):
                 params = win.params(prob.params(before.patched(update)))
-                w0, lam0 = win.start(first.w, first.lam_g)
+                w0, lam0 = win.start(plan.w, plan.lam_g)
                 r = solve(params, w0, lam0)
-                return r, win.stitch(first.w, first.lam_g, r.w, r.lam_g)[0]
+                return r, win.stitch(plan.w, plan.lam_g, r.w, r.lam_g)[0]
 
             (r, w_st), t = _median_run(
-                window_run, repeats, setup=lambda then=setups[label]: fitted_before(then)
+                window_run, repeats, setup=lambda then=then: fitted_before(then)
             )
             lap = prob.nlp.lap_time(w_st, p1)
             viol = max(prob.nlp.violation(w_st, p1))
             status = r.status if viol <= 1e-6 else f"{r.status} (lap viol {viol:.1e})"
-            row_label = f"{label}-window {WINDOW_LENGTH_M:.0f} m"
+            base, own, _ = label.partition(" (own plan)")
+            row_label = f"{base}-window {WINDOW_LENGTH_M:.0f} m" + (" (own plan)" if own else "")
             row = Row(case, row_label, status, lap, r.iterations, t, lap - ref)
             rows.append(_quality(row, prob.nlp, w_st, p1, cold.w))
     for name, solver in prob.sqp.items():
         # the SQP replans from IPOPT's first plan, and from its own (as a planner that
         # plans with the SQP and replans after each update)
-        own = solver.solve(p0, initial_guess(prob.nlp, p0))
-        starts = {f"sqp-{name}": first, f"sqp-{name} (own plan)": own}
+        starts = {f"sqp-{name}": first, f"sqp-{name} (own plan)": owns[name]}
         for label, start in starts.items():
             if start.status not in ("optimal", "acceptable"):
                 rows.append(Row(case, f"{label} (first plan)", start.status, float("nan"), 0, 0))
