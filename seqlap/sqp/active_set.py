@@ -237,7 +237,11 @@ class ActiveSetQP(QPBackend):
         polish), a first round that proposes more changes than the QP has intervals
         ends the rounds at once: on the Berlin replans that saved 5 of the rain
         onset's 22 solves in failed rounds and 209 of the oil-spot window's 615
-        (1.4 s of 16 s), with the same QPs verified and the same iterates.
+        (1.4 s of 16 s), with the same QPs verified and the same iterates.  With
+        local QPs, so does a first round whose changes lie on stretches over
+        ``MAX_SHARE`` of the intervals (no local QP follows either): side by side,
+        the rain onset 2.15 -> 1.86 s and the wet-apex window 0.31 -> 0.26 s, the
+        same iterates.
 
         When the changes of a round, all applied at once, leave the working set
         dependent (the next KKT solve inexact), the rounds go back one round and make
