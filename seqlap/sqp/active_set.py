@@ -51,11 +51,12 @@ def _bound_tol(tol: float, b: np.ndarray) -> np.ndarray:
 
 
 #: With local QPs, a remembered set whose first round proposes more changes than
-#: this goes to the local QP at once (unless their stretches cover more than
-#: ``MAX_SHARE`` of the lap: then the rounds go on).  Measured on the Berlin replans (oil spot, rain
-#: onset, wet apex; 40 QPs): of the sets whose first round proposed up to 10 changes
-#: 8 of 9 verified within 6 rounds, of those with more than 10 one of 31 (17
-#: changes, 3 rounds); each failed round costs a factorisation (10-15 ms).
+#: this goes to the local QP at once (on stretches over ``MAX_SHARE`` of the lap it
+#: goes to the inner back end, see :meth:`ActiveSetQP._rounds`).  Measured on the
+#: Berlin replans (oil spot, rain onset, wet apex; 40 QPs): of the sets whose first
+#: round proposed up to 10 changes 8 of 9 verified within 6 rounds, of those with
+#: more than 10 one of 31 (17 changes, 3 rounds); each failed round costs a
+#: factorisation (10-15 ms).
 LOCAL_AFTER = 16
 
 
@@ -298,13 +299,7 @@ class ActiveSetQP(QPBackend):
                 # at once (measured on the Berlin replans and their 500 m windows, 42
                 # such QPs: the rounds verified none, in 90 KKT solves)
                 break
-            if (
-                guess
-                and k == 0
-                and self._cut_for_local(qp)
-                and changed > LOCAL_AFTER
-                and self._first[2].mean() <= MAX_SHARE
-            ):
+            if guess and k == 0 and self._cut_for_local(qp) and changed > LOCAL_AFTER:
                 # many changes: the rounds rarely settle, the local QP usually does
                 break
             if guess and k == 0 and 0 < qp.blocks < changed:
