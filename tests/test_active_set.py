@@ -43,6 +43,25 @@ def _objective(qp, z):
     return 0.5 * z @ sym_matvec(qp.P, z) + qp.c @ z
 
 
+def _count_calls(asq: ActiveSetQP) -> tuple[list[int], list[int]]:
+    """Instrument ``asq`` (its layout built): the list that grows by one per KKT
+    solve, and the list of how many KKT solves had run at each inner back-end call."""
+    solves: list[int] = []
+    at_inner: list[int] = []
+    layout_solve, inner_solve = asq._layout.solve, asq.inner.solve
+
+    def counted(*args, **kwargs):
+        solves.append(1)
+        return layout_solve(*args, **kwargs)
+
+    def inner(*args, **kwargs):
+        at_inner.append(len(solves))
+        return inner_solve(*args, **kwargs)
+
+    asq._layout.solve, asq.inner.solve = counted, inner
+    return solves, at_inner
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_active_set_matches_clarabel_and_warm_starts(seed) -> None:
     rng = np.random.default_rng(seed)
@@ -102,20 +121,7 @@ def test_a_flood_of_changes_goes_to_the_back_end_after_one_round() -> None:
     H, C, q, J, g = _data(np.random.default_rng(5))
     box = np.full(N * NA, 0.8)
     asq.solve(st.build(H, q, J, g, -box, box, 5.0, C))
-    lay = asq._layout
-    solves: list[int] = []
-    at_inner: list[int] = []
-    layout_solve, inner_solve = lay.solve, asq.inner.solve
-
-    def counted(*args, **kwargs):
-        solves.append(1)
-        return layout_solve(*args, **kwargs)
-
-    def inner(*args, **kwargs):
-        at_inner.append(len(solves))
-        return inner_solve(*args, **kwargs)
-
-    lay.solve, asq.inner.solve = counted, inner
+    _, at_inner = _count_calls(asq)
     H2, C2, q2, J2, g2 = _data(np.random.default_rng(105), scale=3.0)
     qp2 = st.build(H2, q2, J2, g2, -box, box, 5.0, C2)
     res = asq.solve(qp2)

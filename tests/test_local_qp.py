@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_active_set import NA, NO, _data, _structure
+from test_active_set import NA, NO, _count_calls, _data, _objective, _structure
 
 from seqlap.sqp import active_set, local_qp
 from seqlap.sqp.active_set import ActiveSetQP, _KKTLayout
@@ -22,8 +22,20 @@ CHANGED = np.arange(12, 16)  # the intervals the update changes
 TIGHT = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10}
 
 
-def _objective(qp, z):
-    return 0.5 * z @ sym_matvec(qp.P, z) + qp.c @ z
+@pytest.fixture
+def small_lap(monkeypatch):
+    """Margins and size of the local QPs for a 40-interval QP (the defaults are for
+    laps of hundreds)."""
+    monkeypatch.setattr(local_qp, "MARGIN_BLOCKS", 2)
+    monkeypatch.setattr(local_qp, "MIN_GAP_BLOCKS", 3)
+    monkeypatch.setattr(local_qp, "MIN_BLOCKS", 10)
+
+
+def _assert_same_objective(qp, res) -> None:
+    ref = make_backend("clarabel", TIGHT).solve(qp)
+    assert abs(_objective(qp, res.z) - _objective(qp, ref.z)) <= 1e-7 * max(
+        1.0, abs(_objective(qp, ref.z))
+    )
 
 
 def _pair(seed):
@@ -65,13 +77,9 @@ def test_the_condensed_outside_gives_the_whole_qps_step(seed) -> None:
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_a_local_update_is_solved_by_a_local_qp(seed, monkeypatch) -> None:
-    # margins and size for a 40-interval QP (the defaults are for laps of hundreds)
-    monkeypatch.setattr(local_qp, "MARGIN_BLOCKS", 2)
-    monkeypatch.setattr(local_qp, "MIN_GAP_BLOCKS", 3)
-    monkeypatch.setattr(local_qp, "MIN_BLOCKS", 10)
+@pytest.mark.usefixtures("small_lap")
+def test_a_local_update_is_solved_by_a_local_qp(seed) -> None:
     qp, rows, bounds = _pair(seed)
-    ref = make_backend("clarabel", TIGHT).solve(qp)
     # one round only: the old active set does not verify, the local QP takes over
     asq = ActiveSetQP(
         make_backend("clarabel", TIGHT),
@@ -84,9 +92,7 @@ def test_a_local_update_is_solved_by_a_local_qp(seed, monkeypatch) -> None:
     assert res.status == "solved"
     assert asq.stats["inner"] == 0
     assert asq.stats["local"] == 1
-    assert abs(_objective(qp, res.z) - _objective(qp, ref.z)) <= 1e-7 * max(
-        1.0, abs(_objective(qp, ref.z))
-    )
+    _assert_same_objective(qp, res)
     assert np.max(np.abs(sym_matvec(qp.P, res.z) + qp.c + qp.A.T @ res.y + res.y_bounds)) < 1e-7
 
 
@@ -110,6 +116,7 @@ def test_stretches_beyond_the_share_are_left_to_the_back_end() -> None:
     assert local_qp.local_solve(lay, qp, rows, bounds, wide, inner, 1e-10) is None
 
 
+@pytest.mark.usefixtures("small_lap")
 @pytest.mark.parametrize("share, expected", [(0.05, "inner"), (1.0, "local")])
 def test_changes_over_too_wide_a_share_go_to_the_back_end_after_one_round(
     share, expected, monkeypatch
@@ -117,30 +124,17 @@ def test_changes_over_too_wide_a_share_go_to_the_back_end_after_one_round(
     """A remembered set whose first round proposes changes on stretches over
     ``MAX_SHARE`` of the intervals gets neither more rounds nor a local QP: the back
     end is called after one KKT solve.  Below that share the local QP solves it."""
-    monkeypatch.setattr(local_qp, "MARGIN_BLOCKS", 2)
-    monkeypatch.setattr(local_qp, "MIN_GAP_BLOCKS", 3)
-    monkeypatch.setattr(local_qp, "MIN_BLOCKS", 10)
     monkeypatch.setattr(local_qp, "MAX_SHARE", share)
     monkeypatch.setattr(active_set, "MAX_SHARE", share)
+    # the rounds are not cut short for the local QP: only the share can end them
+    monkeypatch.setattr(active_set, "LOCAL_AFTER", 10**9)
     qp, rows, bounds = _pair(1)
     asq = ActiveSetQP(
         make_backend("clarabel", TIGHT), local=lambda: make_backend("clarabel", TIGHT)
     )
     asq._layout = _KKTLayout(qp)
     asq._rows, asq._bounds = rows, bounds
-    solves: list[int] = []
-    at_inner: list[int] = []
-    layout_solve, inner_solve = asq._layout.solve, asq.inner.solve
-
-    def counted(*args, **kwargs):
-        solves.append(1)
-        return layout_solve(*args, **kwargs)
-
-    def inner(*args, **kwargs):
-        at_inner.append(len(solves))
-        return inner_solve(*args, **kwargs)
-
-    asq._layout.solve, asq.inner.solve = counted, inner
+    _, at_inner = _count_calls(asq)
     res = asq.solve(qp)
     assert res.status == "solved"
     assert asq.stats[expected] == 1, asq.stats
@@ -148,7 +142,4 @@ def test_changes_over_too_wide_a_share_go_to_the_back_end_after_one_round(
         assert at_inner == [1] and asq.stats["local"] == 0
     else:
         assert at_inner == []
-    ref = make_backend("clarabel", TIGHT).solve(qp)
-    assert abs(_objective(qp, res.z) - _objective(qp, ref.z)) <= 1e-7 * max(
-        1.0, abs(_objective(qp, ref.z))
-    )
+    _assert_same_objective(qp, res)
