@@ -189,9 +189,10 @@ def replan_rows(
         win = make_window(prob.nlp, centre - WINDOW_LEAD_M, WINDOW_LENGTH_M)
         lam_x = np.asarray(first.lam_x).reshape(prob.nlp.n_intervals, prob.nlp.n_blk)
         ipopt_win = IpoptSolver(win.nlp, compiled=False)
-        # label: (solve, setup, plan the window is cut from)
+        # row label: (solve, setup, plan the window is cut from)
+        win_label = f"-window {WINDOW_LENGTH_M:.0f} m"
         runs = {
-            "ipopt": (
+            "ipopt" + win_label: (
                 lambda p, w0, lam0: ipopt_win.solve(p, w0, lam0, lam_x[win.blocks].ravel()),
                 None,
                 first,
@@ -208,9 +209,9 @@ def replan_rows(
             def sqp_solve(p, w0, lam0, s=sqp_win):
                 return s.solve(p, w0, lam0)
 
-            runs[f"sqp-{name}"] = (sqp_solve, window_before, first)
+            runs[f"sqp-{name}{win_label}"] = (sqp_solve, window_before, first)
             if owns[name].status in ("optimal", "acceptable"):
-                runs[f"sqp-{name} (own plan)"] = (sqp_solve, window_before, owns[name])
+                runs[f"sqp-{name}{win_label} (own plan)"] = (sqp_solve, window_before, owns[name])
         for label, (solve, then, plan) in runs.items():
 
             def window_run(solve=solve, plan=plan):
@@ -225,9 +226,7 @@ def replan_rows(
             lap = prob.nlp.lap_time(w_st, p1)
             viol = max(prob.nlp.violation(w_st, p1))
             status = r.status if viol <= 1e-6 else f"{r.status} (lap viol {viol:.1e})"
-            base, own, _ = label.partition(" (own plan)")
-            row_label = f"{base}-window {WINDOW_LENGTH_M:.0f} m" + (" (own plan)" if own else "")
-            row = Row(case, row_label, status, lap, r.iterations, t, lap - ref)
+            row = Row(case, label, status, lap, r.iterations, t, lap - ref)
             rows.append(_quality(row, prob.nlp, w_st, p1, cold.w))
     for name, solver in prob.sqp.items():
         # the SQP replans from IPOPT's first plan, and from its own (as a planner that
