@@ -380,3 +380,23 @@ def test_a_rescue_back_end_solves_what_the_first_leaves_unsolved(problem):
     # a QP the first back end solves is not handed over
     plain = RescuedQP(make_backend("piqp"), make_backend("clarabel"))
     assert plain.solve(qp).status == "solved" and plain.stats["rescued"] == 0
+
+
+def test_piqp_retries_a_stalled_qp_with_refinement_and_keeps_it_on(problem):
+    qp, z, _, _ = problem
+    # held to 3 iterations, the first solve ends at its limit: one more solve follows,
+    # with every KKT solve refined, and refinement stays on for the next QP
+    piqp = make_backend("piqp", {"max_iter": 3})
+    assert not piqp.refining
+    r = piqp.solve(qp)
+    assert r.status == "max_iterations" and r.iterations == 6
+    assert piqp.refining
+    assert piqp.solve(qp).iterations == 3  # no second retry once refining
+    # a QP solved at the first attempt leaves refinement off
+    plain = make_backend("piqp")
+    r = plain.solve(qp)
+    assert r.status == "solved" and not plain.refining
+    np.testing.assert_allclose(r.z, z, atol=1e-5)
+    # a refinement setting given by the user is kept
+    fixed = make_backend("piqp", {"max_iter": 3, "iterative_refinement_always_enabled": False})
+    assert fixed.solve(qp).iterations == 3 and not fixed.refining

@@ -23,6 +23,8 @@ from seqlap.errors import InputError
 from seqlap.sqp.qp import QP
 
 BIG = 1e30  # OSQP takes bounds at or beyond 1e30 as infinite (OSQP_INFTY)
+#: PIQP's setting that refines every KKT solve (see :class:`PIQPBackend`).
+REFINE = "iterative_refinement_always_enabled"
 
 
 @dataclass(frozen=True)
@@ -238,6 +240,17 @@ class PIQPBackend(QPBackend):
     to Clarabel).  Being an interior-point method it takes no warm start: ``z0``
     and ``y0`` are ignored (the active-set layer in front of it does the warm
     starting).
+
+    A QP that ends at ``max_iter`` or ``failed`` is solved once more with PIQP's
+    iterative refinement of every KKT solve, which then stays on for this back end's
+    later QPs (``refining``).  Measured on the whole-lap QPs of the torque-vectoring
+    model (Spielberg, a global friction scale): PIQP's dual residual stalled at
+    about 1e-6 from its 28th iteration (step lengths 0, regularisation at its floor)
+    until the limit, 1.5 s per QP, and Clarabel then took 2 s more; with refinement
+    PIQP solves them in 30-33 iterations (0.7 s).  It is not on from the start:
+    on the Berlin double-track QPs, which never stall, it costs 28 % more time per
+    QP for the same iterations.  A setting ``iterative_refinement_always_enabled``
+    given by the user is kept as given.
     """
 
     name = "piqp"
@@ -252,9 +265,15 @@ class PIQPBackend(QPBackend):
         import piqp  # noqa: F401  (import error surfaces at construction)
 
         self.settings = {**self.DEFAULTS, **(settings or {})}
+        self._may_refine = REFINE not in self.settings
         self._solver = None
         self._eq: np.ndarray | None = None
         self._ineq: np.ndarray | None = None
+
+    @property
+    def refining(self) -> bool:
+        """Whether every KKT solve is refined (after a stalled QP; see the class)."""
+        return bool(self.settings.get(REFINE, False))
 
     def _split(self, qp: QP):
         eq, ineq = self._eq, self._ineq
@@ -288,13 +307,19 @@ class PIQPBackend(QPBackend):
                 P=qp.P, c=qp.c, A=A_eq, b=b, G=G, h_l=h_l, h_u=h_u, x_l=qp.lb, x_u=qp.ub
             )
         status = _piqp_status(str(self._solver.solve()))
+        iterations = int(self._solver.result.info.iter)
+        if status in ("max_iterations", "failed") and self._may_refine and not self.refining:
+            self.settings[REFINE] = True
+            setattr(self._solver.settings, REFINE, True)
+            status = _piqp_status(str(self._solver.solve()))
+            iterations += int(self._solver.result.info.iter)
         res = self._solver.result
         y = np.zeros(qp.A.shape[0])
         y[eq] = res.y
         y[ineq] = np.asarray(res.z_u) - np.asarray(res.z_l)
         y_bounds = np.asarray(res.z_bu) - np.asarray(res.z_bl)
         z = np.array(res.x, dtype=float)
-        return QPResult(status, z, y, y_bounds, int(res.info.iter), time.perf_counter() - t0)
+        return QPResult(status, z, y, y_bounds, iterations, time.perf_counter() - t0)
 
 
 def _piqp_status(text: str) -> str:
