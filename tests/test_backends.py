@@ -382,21 +382,20 @@ def test_a_rescue_back_end_solves_what_the_first_leaves_unsolved(problem):
     assert plain.solve(qp).status == "solved" and plain.stats["rescued"] == 0
 
 
-def test_piqp_retries_a_stalled_qp_with_refinement_and_keeps_it_on(problem):
+def test_piqp_retries_a_stalled_qp_once_with_refinement(problem):
     qp, z, _, _ = problem
     # held to 3 iterations, the first solve ends at its limit: one more solve follows,
-    # with every KKT solve refined, and refinement stays on for the next QP
+    # with every KKT solve refined; the next QP starts without refinement again
     piqp = make_backend("piqp", {"max_iter": 3})
-    assert not piqp.refining
     r = piqp.solve(qp)
-    assert r.status == "max_iterations" and r.iterations == 6
-    assert piqp.refining
-    assert piqp.solve(qp).iterations == 3  # no second retry once refining
-    # a QP solved at the first attempt leaves refinement off
+    assert r.status == "max_iterations" and r.iterations == 6 and piqp.refined == 1
+    assert not piqp._solver.settings.iterative_refinement_always_enabled
+    assert piqp.solve(qp).iterations == 6 and piqp.refined == 2
+    # a QP solved at the first attempt is not solved again
     plain = make_backend("piqp")
     r = plain.solve(qp)
-    assert r.status == "solved" and not plain.refining
+    assert r.status == "solved" and plain.refined == 0
     np.testing.assert_allclose(r.z, z, atol=1e-5)
-    # a refinement setting given by the user is kept
+    # a refinement setting given by the user is kept: no retry
     fixed = make_backend("piqp", {"max_iter": 3, "iterative_refinement_always_enabled": False})
-    assert fixed.solve(qp).iterations == 3 and not fixed.refining
+    assert fixed.solve(qp).iterations == 3 and fixed.refined == 0

@@ -12,6 +12,7 @@ from seqlap.friction import CirclePatch, FrictionBasis, FrictionMap, fit_wheel_f
 from seqlap.guess import initial_guess
 from seqlap.model import build_model
 from seqlap.sqp.active_set import ActiveSetQP
+from seqlap.sqp.backends import REFINE
 from seqlap.sqp.solver import SQPOptions, SQPSolver
 from seqlap.track import Track
 from seqlap.vehicle import load_vehicle
@@ -164,3 +165,16 @@ def test_careful_active_set_rounds_save_back_end_calls(setup) -> None:
     assert on.objective == pytest.approx(off.objective, rel=1e-9)
     assert on.qp_layer["careful"] >= 1 and off.qp_layer["careful"] == 0
     assert on.qp_layer["inner"] < off.qp_layer["inner"]
+
+
+def test_piqp_refinement_retry_on_the_whole_qps_only(setup):
+    # the whole-QP back end retries a stalled QP with refinement; the local QPs'
+    # back ends do not (their results are verified on the whole QP), unless the
+    # user sets refinement, which both then keep
+    nlp = setup[0]
+    solver = SQPSolver(nlp, SQPOptions(qp="piqp"))
+    assert solver.backend.inner.first._may_refine
+    assert not solver.backend.local()._may_refine
+    user = SQPSolver(nlp, SQPOptions(qp="piqp", qp_settings={REFINE: True}))
+    for backend in (user.backend.inner.first, user.backend.local()):
+        assert backend.settings[REFINE] is True and not backend._may_refine

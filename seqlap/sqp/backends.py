@@ -242,15 +242,17 @@ class PIQPBackend(QPBackend):
     starting).
 
     A QP that ends at ``max_iter`` or ``failed`` is solved once more with PIQP's
-    iterative refinement of every KKT solve, which then stays on for this back end's
-    later QPs (``refining``).  Measured on the whole-lap QPs of the torque-vectoring
-    model (Spielberg, a global friction scale): PIQP's dual residual stalled at
-    about 1e-6 from its 28th iteration (step lengths 0, regularisation at its floor)
-    until the limit, 1.5 s per QP, and Clarabel then took 2 s more; with refinement
-    PIQP solves them in 30-33 iterations (0.7 s).  It is not on from the start:
-    on the Berlin double-track QPs, which never stall, it costs 28 % more time per
-    QP for the same iterations.  A setting ``iterative_refinement_always_enabled``
-    given by the user is kept as given.
+    iterative refinement of every KKT solve (``refined`` counts them).  Measured on
+    the whole-lap QPs of the torque-vectoring model (Spielberg, a global friction
+    scale): PIQP's dual residual stalled at about 1e-6 from its 28th iteration (step
+    lengths 0, regularisation at its floor) until the limit, 1.5 s per QP, and
+    Clarabel then took 2 s more; refined, PIQP solves them in 30-33 iterations
+    (0.7 s), and that replan took 15 s against 33 s.  Refinement is not left on: on
+    the Berlin double-track QPs, which never stall, it costs 28 % more time per QP
+    for the same iterations, and kept on after the first stall it changed the
+    active-set layer's path on a torque-vectoring replan (18 s against 12 s).  A
+    setting ``iterative_refinement_always_enabled`` given by the user is kept as
+    given (no retry).
     """
 
     name = "piqp"
@@ -266,14 +268,10 @@ class PIQPBackend(QPBackend):
 
         self.settings = {**self.DEFAULTS, **(settings or {})}
         self._may_refine = REFINE not in self.settings
+        self.refined = 0  # QPs solved again with refinement (see the class)
         self._solver = None
         self._eq: np.ndarray | None = None
         self._ineq: np.ndarray | None = None
-
-    @property
-    def refining(self) -> bool:
-        """Whether every KKT solve is refined (after a stalled QP; see the class)."""
-        return bool(self.settings.get(REFINE, False))
 
     def _split(self, qp: QP):
         eq, ineq = self._eq, self._ineq
@@ -308,11 +306,12 @@ class PIQPBackend(QPBackend):
             )
         status = _piqp_status(str(self._solver.solve()))
         iterations = int(self._solver.result.info.iter)
-        if status in ("max_iterations", "failed") and self._may_refine and not self.refining:
-            self.settings[REFINE] = True
+        if status in ("max_iterations", "failed") and self._may_refine:
             setattr(self._solver.settings, REFINE, True)
             status = _piqp_status(str(self._solver.solve()))
             iterations += int(self._solver.result.info.iter)
+            setattr(self._solver.settings, REFINE, False)
+            self.refined += 1
         res = self._solver.result
         y = np.zeros(qp.A.shape[0])
         y[eq] = res.y

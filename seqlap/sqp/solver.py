@@ -35,7 +35,7 @@ import numpy as np
 from seqlap.collocation import CollocationNLP
 from seqlap.errors import SeqlapError
 from seqlap.sqp.active_set import ActiveSetQP
-from seqlap.sqp.backends import RescuedQP, make_backend
+from seqlap.sqp.backends import REFINE, RescuedQP, make_backend
 from seqlap.sqp.linearise import Linearizer
 from seqlap.sqp.qp import QPStructure, sym_matvec
 
@@ -273,7 +273,14 @@ class SQPSolver:
         if self.options.active_set:
             local = None
             if self.options.local_qp and self.options.qp != "cvxpy":
-                local = lambda: make_backend(self.options.qp, settings)  # noqa: E731
+                # no PIQP refinement retry for a local QP: its result is verified on
+                # the whole QP anyway, and a stalled one verified (measured: with the
+                # retry a Spielberg torque-vectoring replan took 2.6 s against 0.86 s,
+                # the same iterations)
+                local_settings = settings
+                if self.options.qp == "piqp":
+                    local_settings = {REFINE: False, **settings}
+                local = lambda: make_backend(self.options.qp, local_settings)  # noqa: E731
             self.backend = ActiveSetQP(self.backend, local=local)
         self._last_rho = 0.0
         self.build_time_s = time.perf_counter() - t0
