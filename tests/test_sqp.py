@@ -13,7 +13,7 @@ from seqlap.guess import initial_guess
 from seqlap.model import build_model
 from seqlap.sqp.active_set import ActiveSetQP
 from seqlap.sqp.backends import REFINE
-from seqlap.sqp.solver import SQPOptions, SQPSolver
+from seqlap.sqp.solver import STEADY_GROW, SQPOptions, SQPSolver, next_radius
 from seqlap.track import Track
 from seqlap.vehicle import load_vehicle
 
@@ -178,3 +178,22 @@ def test_piqp_refinement_retry_on_the_whole_qps_only(setup):
     user = SQPSolver(nlp, SQPOptions(qp="piqp", qp_settings={REFINE: True}))
     for backend in (user.backend.inner.first, user.backend.local()):
         assert backend.settings[REFINE] is True and not backend._may_refine
+
+
+def test_the_radius_grows_after_steady_middling_steps_at_it():
+    lo, hi = 1e-9, 10.0
+    # a ratio of 0.3 at the radius leaves it, until the STEADY_GROW-th in a row
+    radius, steady = 0.01, 0
+    for k in range(1, STEADY_GROW):
+        radius, steady = next_radius(radius, 0.01, 0.3, False, steady, lo, hi)
+        assert radius == 0.01 and steady == k
+    radius, steady = next_radius(radius, 0.01, 0.3, False, steady, lo, hi)
+    assert radius == 0.02 and steady == 0
+    # a middling step inside the radius, or a bad one, breaks the run
+    _, steady = next_radius(0.01, 0.01, 0.3, False, 0, lo, hi)
+    assert next_radius(0.01, 0.005, 0.3, False, steady, lo, hi) == (0.01, 0)
+    assert next_radius(0.01, 0.01, 0.1, False, STEADY_GROW - 1, lo, hi) == (0.005, 0)
+    # the usual rules: a good step at the radius doubles it, an f-step too
+    assert next_radius(0.01, 0.01, 0.9, False, 0, lo, hi) == (0.02, 0)
+    assert next_radius(0.01, 0.01, -5.0, True, 2, lo, hi) == (0.02, 0)
+    assert next_radius(8.0, 8.0, 0.9, False, 0, lo, hi) == (hi, 0)

@@ -64,6 +64,13 @@ PENALTY_BOOSTS = 3
 #: (measured: a window whose pinned exit speed cannot be reached after a wet patch
 #: crawled at a violation of 1.79e-2 from iteration 90 to the limit of 300).
 INFEASIBLE_STALL_ITER = 30
+#: Accepted steps in a row at the radius with a ratio between 0.25 and 0.5 (which
+#: leave the radius as it is) after which the radius is doubled all the same.
+#: Measured: on a torque-vectoring replan (Hockenheim, a 25 m circle of mu 0.6) the
+#: ratio stayed at 0.25-0.47 for every radius from 0.0045 down to 0.0006, where the
+#: radius then sat for 220 iterations (295 in all): the model's error there is of
+#: first order, so a smaller radius does not make the model better.
+STEADY_GROW = 3
 
 
 @dataclass(frozen=True)
@@ -415,6 +422,7 @@ class SQPSolver:
         stalled = False
         boosts, nu_floor = 0, 0.0  # l1 weight raised where the merit stalled infeasible
         local_step = 0.0  # max |e| of the condensed local step (not bounded by the radius)
+        steady = 0  # accepted steps in a row at the radius with a ratio in [0.25, 0.5]
         for it in range(opt.max_iter + 1):
             if need_lin:
                 lin = lin_.evaluate(w, P, lam_o)
@@ -564,14 +572,12 @@ class SQPSolver:
                 lam_o = res.y.reshape(n, lin_.n_o)
                 z_warm, y_warm = res.z, res.y
                 need_lin = True
-                if note == "f-step":
-                    if step_inf >= 0.99 * radius:
-                        radius = min(2.0 * radius, opt.radius_max)
-                elif ratio > 0.5 and step_inf >= 0.99 * radius:
-                    radius = min(2.0 * radius, opt.radius_max)
-                elif ratio < 0.25:
-                    radius = max(0.5 * step_inf, opt.radius_min)
+                radius, steady = next_radius(
+                    radius, step_inf, ratio, note == "f-step", steady,
+                    opt.radius_min, opt.radius_max,
+                )  # fmt: skip
             else:
+                steady = 0
                 radius = 0.25 * max(step_inf, opt.radius_min)
                 need_lin = False
                 if radius < opt.radius_min or step_inf < 1e-14:
@@ -775,6 +781,35 @@ class SQPSolver:
         if self.options.callback is not None:
             self.options.callback(record)
         log.debug("sqp %s", record)
+
+
+def next_radius(
+    radius: float,
+    step_inf: float,
+    ratio: float,
+    f_step: bool,
+    steady: int,
+    radius_min: float,
+    radius_max: float,
+) -> tuple[float, int]:
+    """Trust radius after an accepted step, and the new count of ``steady`` steps.
+
+    ``step_inf`` is the step's infinity norm, ``ratio`` its actual over predicted
+    merit reduction, ``f_step`` whether it was taken for its objective decrease
+    (:meth:`SQPSolver._objective_step`).  A step at the radius doubles it when its
+    ratio is above 0.5 (or it is an f-step); below 0.25 the radius becomes half the
+    step.  In between the radius stays, unless this is the ``STEADY_GROW``-th such
+    step at the radius in a row: then it doubles (see ``STEADY_GROW``).
+    """
+    at_radius = step_inf >= 0.99 * radius
+    if f_step:
+        return (min(2.0 * radius, radius_max) if at_radius else radius), 0
+    steady = steady + 1 if (at_radius and 0.25 <= ratio <= 0.5) else 0
+    if (ratio > 0.5 and at_radius) or steady >= STEADY_GROW:
+        return min(2.0 * radius, radius_max), 0
+    if ratio < 0.25:
+        return max(0.5 * step_inf, radius_min), steady
+    return radius, steady
 
 
 def _next_term(J_next: np.ndarray, next_cols: np.ndarray, dm: np.ndarray) -> np.ndarray:
