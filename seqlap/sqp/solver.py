@@ -67,9 +67,10 @@ INFEASIBLE_STALL_ITER = 30
 #: Accepted steps in a row at the radius with a ratio between 0.25 and 0.5 (which
 #: leave the radius as it is) after which the radius is doubled all the same.
 #: Measured: on a torque-vectoring replan (Hockenheim, a 25 m circle of mu 0.6) the
-#: ratio stayed at 0.25-0.47 for every radius from 0.0045 down to 0.0006, where the
-#: radius then sat for 220 iterations (295 in all): the model's error there is of
-#: first order, so a smaller radius does not make the model better.
+#: ratio stayed at 0.25-0.47 at every radius from 0.0045 down to 0.0006, where the
+#: radius then sat for 220 iterations (295 in all).  The model is exact to first
+#: order there (the same step scaled by 0.5, 0.1, 0.01 gives ratios 0.77, 0.99,
+#: 1.00): the steps at a smaller radius are other steps, with the same ratio.
 STEADY_GROW = 3
 
 
