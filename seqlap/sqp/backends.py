@@ -234,10 +234,13 @@ class PIQPBackend(QPBackend):
     Measured on the Berlin replan QPs (21,728 variables, 11,640 rows): 24-28
     iterations and about 0.3 s per QP, against about 0.85 s for Clarabel's 24-26
     iterations; PIQP's other KKT solvers (condensed, multistage) were slower, and the
-    multistage one does not fit the lap's cyclic coupling.  ``max_iter`` is 100: the
-    QPs it solves take 17-30 iterations, and those measured to run past that ran to
-    any limit (250 on the cold example at ds = 20 m; :class:`RescuedQP` hands them
-    to Clarabel).  Being an interior-point method it takes no warm start: ``z0``
+    multistage one does not fit the lap's cyclic coupling.  ``max_iter`` is 50: the
+    QPs it solves take 17-33 iterations (Berlin double track at most 29, the
+    torque-vectoring replans on Spielberg and Budapest at most 33), and those measured
+    to run past that ran to any limit (250 on the cold example at ds = 20 m; the
+    stalls below from their 28th iteration; :class:`RescuedQP` hands them to
+    Clarabel).  At 50 instead of 100, a Spielberg torque-vectoring replan took 16.5 s
+    against 18.0 s, the same iterations.  Being an interior-point method it takes no warm start: ``z0``
     and ``y0`` are ignored (the active-set layer in front of it does the warm
     starting).
 
@@ -245,8 +248,8 @@ class PIQPBackend(QPBackend):
     iterative refinement of every KKT solve (``refined`` counts them).  Measured on
     the whole-lap QPs of the torque-vectoring model (Spielberg, a global friction
     scale): PIQP's dual residual stalled at about 1e-6 from its 28th iteration (step
-    lengths 0, regularisation at its floor) until the limit, 1.5 s per QP, and
-    Clarabel then took 2 s more; refined, PIQP solves them in 30-33 iterations
+    lengths 0, regularisation at its floor) until the limit (then 100), 1.5 s per QP,
+    and Clarabel then took 2 s more; refined, PIQP solves them in 30-33 iterations
     (0.7 s), and that replan took 15 s against 33 s.  Refinement is not left on: on
     the Berlin double-track QPs, which never stall, it costs 28 % more time per QP
     for the same iterations, and kept on after the first stall it changed the
@@ -259,7 +262,7 @@ class PIQPBackend(QPBackend):
     DEFAULTS: ClassVar[dict[str, Any]] = {
         "eps_abs": 1e-9,
         "eps_rel": 1e-10,
-        "max_iter": 100,
+        "max_iter": 50,
         "verbose": False,
     }
 
