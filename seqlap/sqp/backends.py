@@ -240,9 +240,9 @@ class PIQPBackend(QPBackend):
     to run past that ran to any limit (250 on the cold example at ds = 20 m; the
     stalls below from their 28th iteration; :class:`RescuedQP` hands them to
     Clarabel).  At 50 instead of 100, a Spielberg torque-vectoring replan took 16.5 s
-    against 18.0 s, the same iterations.  Being an interior-point method it takes no warm start: ``z0``
-    and ``y0`` are ignored (the active-set layer in front of it does the warm
-    starting).
+    against 18.0 s, the same iterations.  Being an interior-point method it takes
+    no warm start: ``z0`` and ``y0`` are ignored (the active-set layer in front of
+    it does the warm starting).
 
     A QP that ends at ``max_iter`` or ``failed`` is solved once more with PIQP's
     iterative refinement of every KKT solve (``refined`` counts them).  Measured on
