@@ -42,7 +42,7 @@ from seqlap.sqp import local_qp
 from seqlap.sqp import states as st
 from seqlap.sqp.backends import QPBackend, QPResult
 from seqlap.sqp.local_qp import MAX_SHARE, local_solve, stretches
-from seqlap.sqp.qp import QP, SymmetricUpper, sym_matvec
+from seqlap.sqp.qp import QP, SymmetricUpper, refined_solve, sym_matvec
 
 
 def _bound_tol(tol: float, b: np.ndarray) -> np.ndarray:
@@ -533,19 +533,12 @@ class _KKTLayout:
         the unregularised matrix; ``exact``: residual within 1e-9 of max(1, |rhs|).
         None when the solution is not finite."""
         try:
-            x = self._solver.solve(rhs)
-            scale = max(1.0, float(np.max(np.abs(rhs))))
-            for _ in range(4):
-                r = rhs - self._K0 @ x
-                res = float(np.max(np.abs(r)))
-                if not np.isfinite(res) or res <= 1e-12 * scale:
-                    break
-                x = x + self._solver.solve(r)
+            x, res = refined_solve(self._solver.solve, self._K0, rhs, steps=4, stop_tol=1e-12)
         except (ValueError, RuntimeError):
             return None
         if not np.all(np.isfinite(x)):
             return None
-        return x, res <= 1e-9 * scale
+        return x, bool(res <= 1e-9)
 
     def _settle_fixed_rows(self, qp: QP, rows, free, v: _StepView, d_fix):
         """Rows guessed active whose variables are all fixed cannot be held at their

@@ -28,7 +28,7 @@ import scipy.sparse as sp
 
 from seqlap.sqp import states as st
 from seqlap.sqp.backends import QPBackend
-from seqlap.sqp.qp import QP
+from seqlap.sqp.qp import QP, refined_solve
 
 if TYPE_CHECKING:
     from seqlap.sqp.active_set import _KKTLayout
@@ -293,35 +293,13 @@ def _solve_by_components(K: sp.csc_matrix, K0: sp.csc_matrix, B: sp.csc_matrix):
         K0u = K0[idx][:, idx]
         K0c = (K0u + K0u.T - sp.diags(K0u.diagonal())).tocsr()
         # the first column (p = 0) first: a singular chain shows there
-        Xc = np.zeros_like(Bd)
-        ok = _refined(solver, K0c, Bd[:, :1], Xc[:, :1])
-        if ok:
-            ok = _refined(solver, K0c, Bd[:, 1:], Xc[:, 1:])
-        if not ok:
+        x0, res0 = refined_solve(solver.solve, K0c, Bd[:, 0], steps=3, stop_tol=1e-10)
+        if not res0 <= 1e-9:
             bad.append(idx)
             continue
-        x[np.ix_(idx, cols)] = Xc
+        Xp, res = refined_solve(solver.solve, K0c, Bd[:, 1:], steps=3, stop_tol=1e-10)
+        if not np.all(res <= 1e-9):
+            bad.append(idx)
+            continue
+        x[np.ix_(idx, cols)] = np.column_stack([x0, Xp])
     return x, bad
-
-
-def _refined(solver, K0: sp.csr_matrix, B: np.ndarray, X: np.ndarray) -> bool:
-    """Solve K0 X = B in place with the factorisation ``solver`` of the regularised
-    matrix, refined against K0 (the whole symmetric matrix); True when every
-    column is within 1e-9 of max(1, |b|)."""
-    if B.shape[1] == 0:
-        return True
-    for j in range(B.shape[1]):
-        X[:, j] = solver.solve(B[:, j])
-    scale = np.maximum(1.0, np.max(np.abs(B), axis=0))
-    todo = np.arange(B.shape[1])
-    for _ in range(3):
-        R = B[:, todo] - K0 @ X[:, todo]
-        res = np.max(np.abs(R), axis=0)
-        keep = ~(res <= 1e-10 * scale[todo])
-        if not keep.any():
-            return True
-        todo, R = todo[keep], R[:, keep]
-        for i, j in enumerate(todo):
-            X[:, j] += solver.solve(R[:, i])
-    res = np.max(np.abs(B[:, todo] - K0 @ X[:, todo]), axis=0)
-    return bool(np.all(np.isfinite(X)) and np.all(res <= 1e-9 * scale[todo]))

@@ -18,7 +18,9 @@ between neighbouring intervals (always present in the pattern, zero when unused)
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -42,6 +44,49 @@ def sym_matvec(P_upper: sp.spmatrix, z: np.ndarray) -> np.ndarray:
     """(P + P' - diag P) z: one product with the symmetric matrix whose upper
     triangle ``P_upper`` holds (for several, keep a :class:`SymmetricUpper`)."""
     return SymmetricUpper(P_upper) @ z
+
+
+def refined_solve(
+    solve: Callable[[np.ndarray], np.ndarray],
+    K: Any,
+    B: np.ndarray,
+    steps: int,
+    stop_tol: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """K X = B, column by column, with ``solve`` (the factorisation of a nearby
+    matrix, e.g. K regularised) and iterative refinement against K.
+
+    Args:
+        solve: an approximate solve of one right-hand side, (n,) -> (n,).
+        K: the matrix refined against: anything with ``K @ X`` for X (n, k).
+        B: (n,) or (n, k) right-hand sides.
+        steps: most refinement steps of a column.
+        stop_tol: a column stops refining once its residual max|b - K x|, relative
+            to max(1, max|b|), is at most this.
+
+    Returns:
+        (X shaped like B, the relative residuals after the last step: a float for
+        (n,), (k,) for (n, k); NaN where X is not finite).
+    """
+    one = B.ndim == 1
+    B2 = B[:, None] if one else B
+    k = B2.shape[1]
+    X = np.zeros(B2.shape)
+    for j in range(k):
+        X[:, j] = solve(B2[:, j])
+    scale = np.maximum(1.0, np.max(np.abs(B2), axis=0, initial=0.0))
+    res = np.zeros(k)
+    todo = np.arange(k)
+    for i in range(steps + 1):
+        R = B2[:, todo] - K @ X[:, todo]
+        res[todo] = np.max(np.abs(R), axis=0, initial=0.0) / scale[todo]
+        keep = np.isfinite(res[todo]) & ~(res[todo] <= stop_tol)
+        if i == steps or not keep.any():
+            break
+        todo, R = todo[keep], R[:, keep]
+        for c, j in enumerate(todo):
+            X[:, j] += solve(R[:, c])
+    return (X[:, 0], res[0]) if one else (X, res)
 
 
 def _upper(M: sp.spmatrix) -> sp.csc_matrix:
