@@ -388,14 +388,14 @@ def test_piqp_retries_a_stalled_qp_once_with_refinement(problem):
     # with every KKT solve refined; the next QP starts without refinement again
     piqp = make_backend("piqp", {"max_iter": 3})
     r = piqp.solve(qp)
-    assert r.status == "max_iterations" and r.iterations == 6 and piqp.refined == 1
+    assert r.status == "max_iterations" and r.iterations == 6 and piqp.stats["refined"] == 1
     assert not piqp._solver.settings.iterative_refinement_always_enabled
-    assert piqp.solve(qp).iterations == 6 and piqp.refined == 2
+    assert piqp.solve(qp).iterations == 6 and piqp.stats["refined"] == 2
     # a QP solved at the first attempt is not solved again
     plain = make_backend("piqp")
     r = plain.solve(qp)
-    assert r.status == "solved" and plain.refined == 0
+    assert r.status == "solved" and plain.stats["refined"] == 0
     np.testing.assert_allclose(r.z, z, atol=1e-5)
     # a refinement setting given by the user is kept: no retry
     fixed = make_backend("piqp", {"max_iter": 3, "iterative_refinement_always_enabled": False})
-    assert fixed.solve(qp).iterations == 3 and fixed.refined == 0
+    assert fixed.solve(qp).iterations == 3 and fixed.stats["refined"] == 0

@@ -175,6 +175,10 @@ def test_piqp_refinement_retry_on_the_whole_qps_only(setup):
     solver = SQPSolver(nlp, SQPOptions(qp="piqp"))
     assert solver.backend.inner.first._may_refine
     assert not solver.backend.local()._may_refine
+    # the counters of every layer down the chain reach SQPResult.qp_layer
+    assert {"warm", "local", "inner", "rescued", "refined"} <= set(solver._layer_stats())
+    bare = SQPSolver(nlp, SQPOptions(qp="piqp", active_set=False, qp_rescue=None))
+    assert bare._layer_stats() == {"refined": 0}
     user = SQPSolver(nlp, SQPOptions(qp="piqp", qp_settings={REFINE: True}))
     for backend in (user.backend.inner.first, user.backend.local()):
         assert backend.settings[REFINE] is True and not backend._may_refine

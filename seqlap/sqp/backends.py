@@ -245,7 +245,7 @@ class PIQPBackend(QPBackend):
     it does the warm starting).
 
     A QP that ends at ``max_iter`` or ``failed`` is solved once more with PIQP's
-    iterative refinement of every KKT solve (``refined`` counts them).  Measured on
+    iterative refinement of every KKT solve (``stats["refined"]`` counts them).  Measured on
     the whole-lap QPs of the torque-vectoring model (Spielberg, a global friction
     scale): PIQP's dual residual stalled at about 1e-6 from its 28th iteration (step
     lengths 0, regularisation at its floor) until the limit (then 100), 1.5 s per QP,
@@ -271,7 +271,7 @@ class PIQPBackend(QPBackend):
 
         self.settings = {**self.DEFAULTS, **(settings or {})}
         self._may_refine = REFINE not in self.settings
-        self.refined = 0  # QPs solved again with refinement (see the class)
+        self.stats = {"refined": 0}  # QPs solved again with refinement (see the class)
         self._solver = None
         self._eq: np.ndarray | None = None
         self._ineq: np.ndarray | None = None
@@ -314,7 +314,7 @@ class PIQPBackend(QPBackend):
             status = _piqp_status(str(self._solver.solve()))
             iterations += int(self._solver.result.info.iter)
             setattr(self._solver.settings, REFINE, False)
-            self.refined += 1
+            self.stats["refined"] += 1
         res = self._solver.result
         y = np.zeros(qp.A.shape[0])
         y[eq] = res.y

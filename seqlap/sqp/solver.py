@@ -215,7 +215,9 @@ class SQPResult:
             back end was called on the whole QP), ``polished``
             (the back end's solution made exact on its active set), ``careful``
             (the rounds' retreats to one change per interval); with ``qp_rescue``,
-            ``rescued`` (QPs handed to the rescue back end).
+            ``rescued`` (QPs handed to the rescue back end); with PIQP, ``refined``
+            (QPs it solved once more with iterative refinement, see
+            :class:`seqlap.sqp.backends.PIQPBackend`).
     """
 
     status: str
@@ -305,9 +307,13 @@ class SQPSolver:
 
     # ---- helpers ---------------------------------------------------------------------
     def _layer_stats(self) -> dict[str, int]:
-        """The QP layers' counters so far: the active-set layer's and the rescue's."""
-        stats = dict(getattr(self.backend, "stats", {}))
-        stats.update(getattr(getattr(self.backend, "inner", None), "stats", {}))
+        """The QP layers' counters so far: those of every layer down the chain of
+        back ends (active-set layer, rescue, PIQP's refinement retries)."""
+        stats: dict[str, int] = {}
+        layer = self.backend
+        while layer is not None:
+            stats.update(getattr(layer, "stats", {}))
+            layer = getattr(layer, "inner", None) or getattr(layer, "first", None)
         return stats
 
     def _values_at(self, w: np.ndarray, P: np.ndarray) -> tuple[float, np.ndarray]:
