@@ -108,6 +108,38 @@ def test_objective_step_rule(setup) -> None:
     assert not off._objective_step(f0, f0 - 1e-3, g, 1e-2, kkt)
 
 
+def test_lagrangian_step_rule(setup) -> None:
+    """A step that the merit and the objective rule reject is taken when the
+    Lagrangian with the QP's multipliers falls: a row's violation counts with its
+    multiplier's sign, and no row may be violated beyond the cap."""
+    nlp, _, params0, ref0, _, _ = setup
+    sqp = _sqp(nlp, max_iter=0)
+    lin_ = sqp.lin
+    lam_o = ref0.lam_g.reshape(nlp.n_intervals, nlp.n_g_stage)[:, lin_.oth_r]
+    lin = lin_.evaluate(ref0.w, params0, lam_o)
+    y, kkt, pred_f = lam_o.ravel(), {"primal": 0.0}, 1e-5
+    # the equality row (continuity) of the other rows with the largest multiplier
+    k, j = np.unravel_index(np.argmax(np.where(lin_.eq_o, np.abs(lam_o), 0.0)), lam_o.shape)
+    row, lam, delta = lin_.oth_r[j], lam_o[k, j], 1e-3
+    assert abs(lam) * delta > 100 * pred_f
+    g_t = lin.g.copy()
+    g_t[k, row] -= np.sign(lam) * delta  # lam * (g - bound) = -|lam| delta
+    f_up = lin.f + 0.5 * abs(lam) * delta  # the objective rises by half of that
+    assert not sqp._objective_step(lin.f, f_up, g_t, pred_f, kkt)
+    assert sqp._lagrangian_step(lin, y, f_up, g_t, pred_f, kkt)
+    # the same violation with the other sign raises the Lagrangian
+    g_w = lin.g.copy()
+    g_w[k, row] += np.sign(lam) * delta
+    assert not sqp._lagrangian_step(lin, y, f_up, g_w, pred_f, kkt)
+    # a violation beyond max_violation_f_step; no predicted decrease; switched off
+    g_big = lin.g.copy()
+    g_big[k, row] -= np.sign(lam) * 10 * sqp.options.max_violation_f_step
+    assert not sqp._lagrangian_step(lin, y, f_up, g_big, pred_f, kkt)
+    assert not sqp._lagrangian_step(lin, y, f_up, g_t, -pred_f, kkt)
+    off = _sqp(nlp, max_iter=0, lagrangian_step=False)
+    assert not off._lagrangian_step(lin, y, f_up, g_t, pred_f, kkt)
+
+
 def test_per_row_penalty_weights_reach_the_same_replan(setup) -> None:
     """With one l1 weight per kind of row (the default) the replan converges to the
     same lap as with one weight for all rows."""

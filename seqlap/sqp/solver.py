@@ -187,6 +187,7 @@ class SQPOptions:
     local_qp: bool = True
     max_violation_f_step: float = 1e-2
     damp_local_step: bool = True
+    lagrangian_step: bool = True
     qp_settings: dict[str, Any] = field(default_factory=dict)
     callback: Callable[[dict[str, Any]], None] | None = None
 
@@ -553,6 +554,8 @@ class SQPSolver:
                 # the l1 merit rose (see SQPOptions.max_violation_f_step); w_trial is
                 # still the first trial point (a correction replaces it only when taken)
                 accepted, note = True, "f-step"
+            elif not accepted and self._lagrangian_step(lin, res.y, f_t, g_t, pred_f, kkt):
+                accepted, note = True, "l-step"
             record = self._record(it, lin.f, kkt, step_inf, radius, res, ratio, note)
             record["penalty"] = float(nu_rows.max())
             record["pred"], record["ared"] = pred, ared
@@ -580,7 +583,7 @@ class SQPSolver:
                 z_warm, y_warm = res.z, res.y
                 need_lin = True
                 radius, steady = next_radius(
-                    radius, step_inf, ratio, note == "f-step", steady,
+                    radius, step_inf, ratio, note in ("f-step", "l-step"), steady,
                     opt.radius_min, opt.radius_max,
                 )  # fmt: skip
             else:
@@ -698,6 +701,52 @@ class SQPSolver:
         if opt.max_violation_f_step <= 0.0 or not (pred_f > 0.0 and np.isfinite(f_t)):
             return False
         if f_t > f0 - opt.eta * pred_f:
+            return False
+        viol_t = float(np.max(self._violation(g_t), initial=0.0))
+        return viol_t <= max(opt.max_violation_f_step, kkt["primal"])
+
+    def _lagrangian_step(
+        self, lin, y_o: np.ndarray, f_t: float, g_t: np.ndarray, pred_f: float, kkt
+    ) -> bool:
+        """Whether a step that the merit and :meth:`_objective_step` reject is taken
+        because the Lagrangian, with the QP's multipliers, falls as predicted.
+
+        Along the constraints' tangent the l1 merit sees their second-order
+        violation at the full weight nu, while its effect on the objective is
+        lam'c, which the model's Lagrangian Hessian already predicts: near a
+        feasible point with a small objective decrease the merit rejects good
+        steps (the Maratos effect), the second-order corrections rescue only short
+        ones, and the trust region crawls.  L = f + lam'(g - bound) with the QP's
+        multipliers (and the local rows' from stationarity) carries that
+        second-order term with the right sign.  Taken when L falls by at least eta
+        of the model's decrease and no row is violated by more than
+        ``max_violation_f_step`` or the current largest violation.
+        """
+        opt = self.options
+        if (
+            not opt.lagrangian_step
+            or opt.max_violation_f_step <= 0.0
+            or not (pred_f > 0.0 and np.isfinite(f_t))
+        ):
+            return False
+        nlp, lin_ = self.nlp, self.lin
+        n, ngs = nlp.n_intervals, nlp.n_g_stage
+        lam_o = np.asarray(y_o).reshape(n, lin_.n_o)
+        rhs = lin.grad_dt[:, lin_.loc_v] + np.einsum("kor,ko->kr", lin.J_oc, lam_o)
+        lam = np.zeros((n, ngs))
+        lam[:, lin_.loc_r] = -np.linalg.solve(lin.J_cc.transpose(0, 2, 1), rhs[:, :, None])[..., 0]
+        lam[:, lin_.oth_r] = lam_o
+        lo, hi = nlp.lbg.reshape(n, ngs), nlp.ubg.reshape(n, ngs)
+        bound = np.where(lam > 0.0, hi, lo)
+        use = np.isfinite(bound) & (lam != 0.0)
+        bound = np.where(use, bound, 0.0)
+
+        def term(g: np.ndarray) -> float:
+            return float(np.sum(np.where(use, lam * (g - bound), 0.0)))
+
+        c0 = term(lin.g)
+        pred_l = pred_f + c0
+        if not pred_l > 0.0 or (lin.f + c0) - (f_t + term(g_t)) < opt.eta * pred_l:
             return False
         viol_t = float(np.max(self._violation(g_t), initial=0.0))
         return viol_t <= max(opt.max_violation_f_step, kkt["primal"])
