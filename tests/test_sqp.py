@@ -8,7 +8,13 @@ import pytest
 
 from reference.ipopt import IpoptSolver
 from seqlap.collocation import build_nlp
-from seqlap.friction import CirclePatch, FrictionBasis, FrictionMap, fit_wheel_friction
+from seqlap.friction import (
+    CirclePatch,
+    FrictionBasis,
+    FrictionMap,
+    ScalePatch,
+    fit_wheel_friction,
+)
 from seqlap.guess import initial_guess
 from seqlap.model import build_model
 from seqlap.sqp.active_set import ActiveSetQP
@@ -138,6 +144,27 @@ def test_lagrangian_step_rule(setup) -> None:
     assert not sqp._lagrangian_step(lin, y, f_up, g_t, -pred_f, kkt)
     off = _sqp(nlp, max_iter=0, lagrangian_step=False)
     assert not off._lagrangian_step(lin, y, f_up, g_t, pred_f, kkt)
+
+
+def test_lagrangian_steps_end_the_crawl_of_a_global_scale() -> None:
+    """mu x 0.9 everywhere, replanned from the plan of mu = 1 (single track, ds 6 m):
+    without the l-step, trust-region steps rescued by second-order corrections
+    crawl (57 iterations, measured); with it the replan reaches the same lap in
+    far fewer."""
+    track = Track.example(ds_m=6.0)
+    nlp = build_nlp(track, build_model(load_vehicle("devbot"), "single_track"))
+    base = FrictionMap.constant(1.0)
+    p0 = nlp.fit_friction(track, base, FrictionBasis())[0]
+    plan = SQPSolver(nlp, SQPOptions()).solve(p0, initial_guess(nlp, p0))
+    assert plan.status == "optimal"
+    p1 = nlp.fit_friction(track, base.patched([ScalePatch(0.9)]), FrictionBasis())[0]
+    on = SQPSolver(nlp, SQPOptions()).solve(p1, plan.w, plan.lam_g)
+    off = SQPSolver(nlp, SQPOptions(lagrangian_step=False)).solve(p1, plan.w, plan.lam_g)
+    assert on.status == off.status == "optimal"
+    assert any(h["note"] == "l-step" for h in on.history)
+    assert not any(h["note"] == "l-step" for h in off.history)
+    assert on.iterations < 0.75 * off.iterations
+    assert nlp.lap_time(on.w, p1) == pytest.approx(nlp.lap_time(off.w, p1), abs=1e-6)
 
 
 def test_per_row_penalty_weights_reach_the_same_replan(setup) -> None:

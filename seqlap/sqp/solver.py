@@ -149,6 +149,17 @@ class SQPOptions:
             iterations (11 s) against 34 (22 s), to a lap 0.33 s lower;
             ``handling_track`` ``optimal`` in 99 iterations, to a lap 0.071 s above
             IPOPT's, where it stopped at 150 (+0.036 s).
+        lagrangian_step: take a step that the merit and the objective rule reject
+            when the Lagrangian with the QP's multipliers falls as predicted
+            (:meth:`SQPSolver._lagrangian_step`, noted ``l-step``).  Measured
+            against it off, the same laps everywhere: global friction scales
+            (mu x 0.9) from a cold plan, Sepang ``double_track_no_transfer`` 44
+            iterations against 90, Sakhir ``single_track`` 48 against 121; cold
+            double-track solves Berlin 40 against 59, Nuerburgring 107 against
+            140, Catalunya 183 against 211, Shanghai 133 against 218,
+            ``handling_track`` 96 both; the Berlin scenarios (6, 8, 21), the 50
+            random updates and the torque-vectoring replans of stop 18 the same
+            iterations.
         active_set: solve each QP first on the last QP's active set (one sparse
             LDL', verified; :mod:`seqlap.sqp.active_set`), the back end only when
             that guess does not verify within a few active-set rounds.
@@ -851,9 +862,10 @@ def next_radius(
     """Trust radius after an accepted step, and the new count of ``steady`` steps.
 
     ``step_inf`` is the step's infinity norm, ``ratio`` its actual over predicted
-    merit reduction, ``f_step`` whether it was taken for its objective decrease
-    (:meth:`SQPSolver._objective_step`).  A step at the radius doubles it when its
-    ratio is above 0.5 (or it is an f-step); below 0.25 the radius becomes half the
+    merit reduction, ``f_step`` whether it was taken for its objective or Lagrangian
+    decrease (:meth:`SQPSolver._objective_step`, :meth:`SQPSolver._lagrangian_step`).
+    A step at the radius doubles it when its ratio is above 0.5 (or it is such a
+    step); below 0.25 the radius becomes half the
     step.  In between the radius stays, unless this is the ``STEADY_GROW``-th such
     step at the radius in a row: then it doubles (see ``STEADY_GROW``).
     """
