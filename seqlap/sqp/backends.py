@@ -234,13 +234,16 @@ class PIQPBackend(QPBackend):
     Measured on the Berlin replan QPs (21,728 variables, 11,640 rows): 24-28
     iterations and about 0.3 s per QP, against about 0.85 s for Clarabel's 24-26
     iterations; PIQP's other KKT solvers (condensed, multistage) were slower, and the
-    multistage one does not fit the lap's cyclic coupling.  ``max_iter`` is 50: the
-    QPs it solves take 17-33 iterations (Berlin double track at most 29, the
-    torque-vectoring replans on Spielberg and Budapest at most 33), and those measured
-    to run past that ran to any limit (250 on the cold example at ds = 20 m; the
-    stalls below from their 28th iteration; :class:`RescuedQP` hands them to
-    Clarabel).  At 50 instead of 100, a Spielberg torque-vectoring replan took 16.5 s
-    against 18.0 s, the same iterations.  Being an interior-point method it takes
+    multistage one does not fit the lap's cyclic coupling.  ``max_iter`` is 100.
+    The lap's QPs take 17-33 iterations (Berlin double track at most 29, the
+    torque-vectoring replans on Spielberg and Budapest at most 33), but a window's
+    can take more: on the Berlin oil-spot window (from the SQP's own plan) 9 of 145
+    took 51-91.  Held to 50 (stop 18), those went to the retry and then to
+    :class:`RescuedQP` (46 rescued), and the window's replan took 166 iterations
+    and 40 s against 83 and 12 s.  The stalls below run to any limit (250 on the
+    cold example at ds = 20 m), so the limit costs them time: at 50 a Spielberg
+    torque-vectoring replan took 16.5 s against 18.0 s at 100, the same
+    iterations.  Being an interior-point method it takes
     no warm start: ``z0`` and ``y0`` are ignored (the active-set layer in front of
     it does the warm starting).
 
@@ -262,7 +265,7 @@ class PIQPBackend(QPBackend):
     DEFAULTS: ClassVar[dict[str, Any]] = {
         "eps_abs": 1e-9,
         "eps_rel": 1e-10,
-        "max_iter": 50,
+        "max_iter": 100,
         "verbose": False,
     }
 
