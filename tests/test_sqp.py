@@ -142,6 +142,8 @@ def test_lagrangian_step_rule(setup) -> None:
     g_big[k, row] -= np.sign(lam) * 10 * sqp.options.max_violation_f_step
     assert not sqp._lagrangian_step(lin, y, f_up, g_big, pred_f, kkt)
     assert not sqp._lagrangian_step(lin, y, f_up, g_t, -pred_f, kkt)
+    # only near a feasible point: not from an iterate that violates a row by more
+    assert not sqp._lagrangian_step(lin, y, f_up, g_t, pred_f, {"primal": 1.0})
     off = _sqp(nlp, max_iter=0, lagrangian_step=False)
     assert not off._lagrangian_step(lin, y, f_up, g_t, pred_f, kkt)
 

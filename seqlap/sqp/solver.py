@@ -729,14 +729,18 @@ class SQPSolver:
         steps (the Maratos effect), the second-order corrections rescue only short
         ones, and the trust region crawls.  L = f + lam'(g - bound) with the QP's
         multipliers (and the local rows' from stationarity) carries that
-        second-order term with the right sign.  Taken when L falls by at least eta
-        of the model's decrease and no row is violated by more than
-        ``max_violation_f_step`` or the current largest violation.
+        second-order term with the right sign.  Taken near a feasible point only:
+        when no row is violated by more than ``max_violation_f_step``, at the
+        iterate and at the trial point, and L falls by at least eta of the model's
+        decrease.  (Far from feasibility the QP's multipliers do not make L a
+        merit: on the cold example at ds = 20 m without the damped local step, l-steps
+        at violations of about 1 turned a ``failed`` solve into an ``infeasible``
+        one.)
         """
         opt = self.options
         if (
             not opt.lagrangian_step
-            or opt.max_violation_f_step <= 0.0
+            or kkt["primal"] > opt.max_violation_f_step
             or not (pred_f > 0.0 and np.isfinite(f_t))
         ):
             return False
@@ -759,8 +763,7 @@ class SQPSolver:
         pred_l = pred_f + c0
         if not pred_l > 0.0 or (lin.f + c0) - (f_t + term(g_t)) < opt.eta * pred_l:
             return False
-        viol_t = float(np.max(self._violation(g_t), initial=0.0))
-        return viol_t <= max(opt.max_violation_f_step, kkt["primal"])
+        return float(np.max(self._violation(g_t), initial=0.0)) <= opt.max_violation_f_step
 
     def _boost(self, boosts: int, nu_rows: np.ndarray, kkt: dict[str, float]) -> float | None:
         """The raised floor of the l1 weights when the trust region has collapsed at
