@@ -231,9 +231,7 @@ class Linearizer:
         rhs = np.concatenate([r_loc[:, :, None], Jca], axis=2)
         sol = -np.linalg.solve(Jcc, rhs)
         e, E = sol[:, :, 0], sol[:, :, 1:]
-        # local multipliers: grad_l + Jcc' lam_l + Joc' lam_o = 0
-        rhs_l = grad[:, lv] + np.einsum("kor,ko->kr", Joc, lam_other)
-        lam_local = -np.linalg.solve(Jcc.transpose(0, 2, 1), rhs_l[:, :, None])[:, :, 0]
+        lam_local = local_multipliers(grad[:, lv], Jcc, Joc, lam_other)
         t2 = time.perf_counter()
 
         lam = np.zeros((n, ngs))
@@ -392,6 +390,17 @@ class Linearizer:
         except (ValueError, RuntimeError):  # a zero pivot
             return False
         return bool(np.all(piv > 1e-12 * np.max(np.abs(piv), initial=0.0)))
+
+
+def local_multipliers(
+    grad_l: np.ndarray, J_cc: np.ndarray, J_oc: np.ndarray, lam_other: np.ndarray
+) -> np.ndarray:
+    """(N, nl) multipliers of the local rows from stationarity with respect to the
+    local variables, grad_l + J_cc' lam_l + J_oc' lam_o = 0: the objective's gradient
+    grad_l (N, nl), the local rows' J_cc (N, nl, nl) and the other rows' J_oc
+    (N, n_o, nl) Jacobians there, and the other rows' multipliers (N, n_o)."""
+    rhs = grad_l + np.einsum("kor,ko->kr", J_oc, lam_other)
+    return -np.linalg.solve(J_cc.transpose(0, 2, 1), rhs[:, :, None])[:, :, 0]
 
 
 def _clip_eigenvalues(H: np.ndarray, min_eig: float) -> tuple[np.ndarray, int]:

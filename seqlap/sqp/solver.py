@@ -36,7 +36,7 @@ from seqlap.collocation import CollocationNLP
 from seqlap.errors import SeqlapError
 from seqlap.sqp.active_set import ActiveSetQP
 from seqlap.sqp.backends import REFINE, RescuedQP, make_backend
-from seqlap.sqp.linearise import Linearizer
+from seqlap.sqp.linearise import Linearizer, local_multipliers
 from seqlap.sqp.qp import QPStructure, sym_matvec
 
 log = logging.getLogger(__name__)
@@ -747,9 +747,10 @@ class SQPSolver:
         nlp, lin_ = self.nlp, self.lin
         n, ngs = nlp.n_intervals, nlp.n_g_stage
         lam_o = np.asarray(y_o).reshape(n, lin_.n_o)
-        rhs = lin.grad_dt[:, lin_.loc_v] + np.einsum("kor,ko->kr", lin.J_oc, lam_o)
         lam = np.zeros((n, ngs))
-        lam[:, lin_.loc_r] = -np.linalg.solve(lin.J_cc.transpose(0, 2, 1), rhs[:, :, None])[..., 0]
+        # the regularisation acts on the reduced variables only: grad_l is grad_dt's
+        grad_l = lin.grad_dt[:, lin_.loc_v]
+        lam[:, lin_.loc_r] = local_multipliers(grad_l, lin.J_cc, lin.J_oc, lam_o)
         lam[:, lin_.oth_r] = lam_o
         lo, hi = nlp.lbg.reshape(n, ngs), nlp.ubg.reshape(n, ngs)
         bound = np.where(lam > 0.0, hi, lo)
