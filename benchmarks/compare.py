@@ -89,10 +89,11 @@ class Row:
     line_dev_m: float = float("nan")  # max |n - n of IPOPT cold| over the lap [m]
 
 
-def _sqp_status(r) -> str:
-    """An SQP result's status, with the QPs its back end left to the rescue back end
-    (``SQPOptions.qp_rescue``): the SQP's own result, but not its back end's alone."""
-    n = r.qp_layer.get("rescued", 0)
+def _status(r) -> str:
+    """A result's status; an SQP result's with the QPs its back end left to the rescue
+    back end (``SQPOptions.qp_rescue``): the SQP's own result, but not its back
+    end's alone.  (IPOPT's results have no QP layer.)"""
+    n = getattr(r, "qp_layer", {}).get("rescued", 0)
     return f"{r.status} ({n} QPs rescued)" if n else r.status
 
 
@@ -153,7 +154,7 @@ def cold_rows(case: str, prob: Problem, friction: FrictionMap, repeats: int) -> 
             lambda s=solver: s.solve(params, w0), repeats, setup=solver.forget_active_set
         )
         lap = prob.nlp.lap_time(r.w, params)
-        row = Row(case, f"sqp-{name}", _sqp_status(r), lap, r.iterations, t, lap - ref)
+        row = Row(case, f"sqp-{name}", _status(r), lap, r.iterations, t, lap - ref)
         rows.append(_quality(row, prob.nlp, r.w, params, res.w))
     rows[0].diff_s = 0.0
     return rows
@@ -232,8 +233,7 @@ def replan_rows(
             )
             lap = prob.nlp.lap_time(w_st, p1)
             viol = max(prob.nlp.violation(w_st, p1))
-            status = r.status if label.startswith("ipopt") else _sqp_status(r)
-            status = status if viol <= 1e-6 else f"{status} (lap viol {viol:.1e})"
+            status = _status(r) if viol <= 1e-6 else f"{_status(r)} (lap viol {viol:.1e})"
             row = Row(case, label, status, lap, r.iterations, t, lap - ref)
             rows.append(_quality(row, prob.nlp, w_st, p1, cold.w))
     for name, solver in prob.sqp.items():
@@ -254,7 +254,7 @@ def replan_rows(
 
             r, t = _median_run(warm_sqp, repeats, setup=lambda then=sqp_before: fitted_before(then))
             lap = prob.nlp.lap_time(r.w, p1)
-            row = Row(case, label, _sqp_status(r), lap, r.iterations, t, lap - ref)
+            row = Row(case, label, _status(r), lap, r.iterations, t, lap - ref)
             rows.append(_quality(row, prob.nlp, r.w, p1, cold.w))
     return rows
 
