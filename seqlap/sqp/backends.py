@@ -243,13 +243,12 @@ class PIQPBackend(QPBackend):
     and 40 s against 83 and 12 s.  The stalls below run to any limit (250 on the
     cold example at ds = 20 m), so the limit costs them time: at 50 a Spielberg
     torque-vectoring replan took 16.5 s against 18.0 s at 100, the same
-    iterations.  Being an interior-point method it takes
-    no warm start: ``z0`` and ``y0`` are ignored (the active-set layer in front of
-    it does the warm starting).
+    iterations.  Being an interior-point method it takes no warm start: ``z0`` and
+    ``y0`` are ignored (the active-set layer in front of it does the warm starting).
 
     A QP that ends at ``max_iter`` or ``failed`` is solved once more with PIQP's
-    iterative refinement of every KKT solve (``stats["refined"]`` counts them).  Measured on
-    the whole-lap QPs of the torque-vectoring model (Spielberg, a global friction
+    iterative refinement of every KKT solve (``stats["refined"]`` counts them).
+    Measured on the whole-lap QPs of the torque-vectoring model (Spielberg, a global friction
     scale): PIQP's dual residual stalled at about 1e-6 from its 28th iteration (step
     lengths 0, regularisation at its floor) until the limit (then 100), 1.5 s per QP,
     and Clarabel then took 2 s more; refined, PIQP solves them in 30-33 iterations

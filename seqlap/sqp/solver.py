@@ -869,9 +869,9 @@ def next_radius(
     merit reduction, ``f_step`` whether it was taken for its objective or Lagrangian
     decrease (:meth:`SQPSolver._objective_step`, :meth:`SQPSolver._lagrangian_step`).
     A step at the radius doubles it when its ratio is above 0.5 (or it is such a
-    step); below 0.25 the radius becomes half the
-    step.  In between the radius stays, unless this is the ``STEADY_GROW``-th such
-    step at the radius in a row: then it doubles (see ``STEADY_GROW``).
+    step); below 0.25 the radius becomes half the step.  In between the radius
+    stays, unless this is the ``STEADY_GROW``-th such step at the radius in a row:
+    then it doubles (see ``STEADY_GROW``).
     """
     at_radius = step_inf >= 0.99 * radius
     if f_step:
