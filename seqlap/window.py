@@ -9,12 +9,24 @@ unchanged), of m + 1 blocks:
 
 Entry and exit are pinned to the current plan: the states and controls of block 0
 and of block m have equal lower and upper bounds (Gamma_y excepted: its
-load-transfer equality fixes it).  Rows that then involve pinned variables only
-(the path rows at both ends, and everything block m has beyond its own
-collocation and load-transfer equalities: its continuity back to block 0 and its
-rate rows) get infinite bounds; they hold already, in the plan the window is cut
-from.  All other rows are those of the full lap, so a stitched solution satisfies
-the full NLP's rows when the window's solve succeeds.
+load-transfer equality fixes it), and so have the states of block 1, which block
+0's pinned states and controls determine through its collocation and continuity
+rows.  Rows that then involve pinned variables only (block 0's path and
+continuity rows, and everything block m has beyond its own collocation and
+load-transfer equalities: its continuity back to block 0 and its rate rows) get
+infinite bounds; they hold already, in the plan the window is cut from.  All other
+rows are those of the full lap, so a stitched solution satisfies the full NLP's
+rows when the window's solve succeeds.
+
+Why block 1's states are pinned rather than left to block 0's continuity rows: the
+two are the same constraint, but where the plan has a state of block 1 at a bound
+(the top speed, a track edge) the QP then holds that state twice, by the
+continuity row and by the bound, and the working set is dependent.  Measured on
+the Berlin wet-apex window started 250 m before the patch (top speed at the
+entry): the active-set rounds cycled on those rows on every QP, all six went to
+the inner back end, and the replan took 0.64 s; with block 1 pinned, 0.24 s, the
+same lap (10 placements from 0 to 450 m before the patch: the same laps, the
+others within the machine's noise).
 
 The window's objective is the time over blocks 0 .. m plus the regularisation on
 them; the lap time of the stitched solution is evaluated on the full NLP.
@@ -87,6 +99,9 @@ class Window:
         for b in (0, self.m):
             lbw[b, pin] = W[b, pin]
             ubw[b, pin] = W[b, pin]
+        states = np.arange(full.nx)  # block 1's, determined by block 0 (module docstring)
+        lbw[1, states] = W[1, states]
+        ubw[1, states] = W[1, states]
         w0 = np.clip(W.ravel(), nlp.lbw, nlp.ubw)
         lam0 = None
         if lam_full is not None:
@@ -184,9 +199,11 @@ def make_window(nlp: CollocationNLP, s_start_m: float, length_m: float) -> Windo
         for i, r in enumerate(names)
         if not r.startswith(("coll", "cont", "rate")) and i not in local
     ]
-    # rows with pinned variables only: path rows at both ends, block m's non-local rows
-    lbg[0, path_rows] = -np.inf
-    ubg[0, path_rows] = np.inf
+    # rows with pinned variables only: block 0's path and continuity rows (block 1's
+    # states are pinned too), block m's non-local rows
+    entry = path_rows + [i for i, r in enumerate(names) if r.startswith("cont")]
+    lbg[0, entry] = -np.inf
+    ubg[0, entry] = np.inf
     free_end = [i for i in range(ngs) if i not in local]
     lbg[m, free_end] = -np.inf
     ubg[m, free_end] = np.inf
