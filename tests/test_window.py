@@ -190,3 +190,27 @@ def test_a_planner_keeps_a_bounded_number_of_window_solvers() -> None:
             assert planner._window_solver((0.0, 200.0)) is first  # reused, now the newest
     assert len(planner._windows) == WINDOW_SOLVERS_KEPT
     assert planner._window_solver((0.0, 200.0)) is not first  # dropped as the oldest, rebuilt
+
+
+def test_block_one_states_are_pinned_with_block_zero(planned) -> None:
+    """Block 0's pinned states and controls determine block 1's states; the window
+    pins them too and relaxes block 0's continuity rows, so a state of block 1 at a
+    bound is not held twice (see the module docstring of seqlap.window)."""
+    planner, first, _, s_patch = planned
+    full = planner.nlp
+    win = make_window(full, s_patch - 100.0, 200.0)
+    w0, _ = win.start(first.w, first.lam_g)
+    nb, nx, ngs = full.n_blk, full.nx, full.n_g_stage
+    lo, hi = win.nlp.lbw.reshape(win.m + 1, nb), win.nlp.ubw.reshape(win.m + 1, nb)
+    W = full.blocks(first.w)[win.blocks]
+    assert np.array_equal(lo[1, :nx], W[1, :nx]) and np.array_equal(hi[1, :nx], W[1, :nx])
+    assert np.all(lo[1, nx : nx + full.nu] < hi[1, nx : nx + full.nu])  # block 1's controls free
+    assert np.all(lo[2, :nx] < hi[2, :nx])
+    cont = [i for i, r in enumerate(full.row_names) if r.startswith("cont")]
+    lbg = win.nlp.lbg.reshape(win.m + 1, ngs)
+    assert np.all(np.isinf(lbg[0, cont])) and np.all(np.isfinite(lbg[1, cont]))
+    # the pin is the plan's own continuity: those rows hold at the plan
+    params = full.fit_friction(planner.track, FrictionMap.constant(1.0))[0]
+    viol = full.evaluate(first.w, params)["row_violation"].reshape(-1, ngs)
+    assert np.max(viol[win.k0, cont]) <= 1e-6
+    assert np.allclose(w0.reshape(win.m + 1, nb)[1, :nx], W[1, :nx])
