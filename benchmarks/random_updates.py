@@ -13,6 +13,13 @@ the cold solve found the better local optimum).
 Prints one line per update and the distribution of replan times (update to
 solution: patching, refitting and solving).  Seeded (``--seed``), so a run can be
 repeated.
+
+With ``--window LENGTH`` each update is replanned by a window of that length
+instead of the full lap, starting a random distance (uniform in 10-90 % of the
+length) before the point of the track nearest the circle's centre: the same
+circles as the full-lap run with the same seed, at window placements that no
+benchmark chose.  The cold IPOPT check is then of the full lap, so its gap also
+holds what the window's pinned ends cost.
 """
 
 from __future__ import annotations
@@ -53,6 +60,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=2026)
     parser.add_argument("--tyre-friction", default="reference", choices=["reference", "wheel"])
     parser.add_argument(
+        "--window",
+        type=float,
+        default=0.0,
+        metavar="LENGTH_M",
+        help="replan each update by a window of this length around it (0: the full lap)",
+    )
+    parser.add_argument(
         "--fallback",
         action="store_true",
         help="let a failed SQP replan fall back to IPOPT (counted separately); default off, "
@@ -64,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     track = Track.from_csv(args.track, ds_m=args.ds)
     rng = np.random.default_rng(args.seed)
+    rng_lead = np.random.default_rng(args.seed + 1)  # window placements: the same circles
     planner = Planner(
         track,
         "devbot",
@@ -83,7 +98,12 @@ def main(argv: list[str] | None = None) -> int:
     times, failures, fallbacks, gaps = [], 0, 0, []
     for i in range(1, args.updates + 1):
         patch = random_patch(track, rng)
-        sol = planner.replan([patch])
+        window = None
+        if args.window > 0:
+            k = int(np.argmin(np.hypot(track.x_m - patch.x_m, track.y_m - patch.y_m)))
+            lead = rng_lead.uniform(0.1, 0.9) * args.window
+            window = (float(track.s_m[k]) - lead, args.window)
+        sol = planner.replan([patch], window=window)
         t = float(sol.stats["total_time_s"])
         times.append(t)
         ok = sol.status in ("optimal", "acceptable")
@@ -94,6 +114,8 @@ def main(argv: list[str] | None = None) -> int:
             f"mu {patch.mu:.2f}: {sol.solver:5s} {sol.status:14s} lap {sol.lap_time_s:8.3f} s "
             f"{sol.iterations:4d} it {t:6.2f} s"
         )
+        if window is not None:
+            line += f" (window from {lead:.0f} m before it)"
         if args.check_every > 0 and i % args.check_every == 0:
             cold = checker.replan(planner.friction, cold=True)
             gap = sol.lap_time_s - cold.lap_time_s
@@ -104,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"\n{args.updates} updates, solver {args.solver}"
         + (f"/{args.qp}" if args.solver == "sqp" else "")
+        + (f", {args.window:g} m windows" if args.window > 0 else "")
         + f": failures {failures}, IPOPT fallbacks {fallbacks}; "
         f"replan time median {q[0]:.2f} s, p90 {q[1]:.2f} s, "
         f"max {q[2]:.2f} s, mean {statistics.mean(times):.2f} s"

@@ -64,13 +64,22 @@ ACTIVE_BOUND = 1e-9
 #: further away the Hessian can be indefinite on the estimated active set (-0.35 at
 #: the second iterate of that replan, for any rho) and the blocks are clipped: going
 #: on to shifts 0.1, 1, 10 instead (inertia correction as in IPOPT) was measured
-#: worse on that replan (not converged in 16 iterations against 10).
+#: worse on that replan (not converged in 16 iterations against 10).  The last step,
+#: rho x 100, is for the torque-vectoring model, whose replans were clipped near their
+#: solutions and converged linearly: with it Spielberg (mu x 0.9) took 10 iterations
+#: against 35, Berlin 10 against 64, Budapest 15 against 66, Hockenheim (a circle) 41
+#: against 81, the same laps, and the other models' replans the same iterations but
+#: one of 50 random Berlin updates (27 against 55).  rho x 1000 as well was measured
+#: too far: Hockenheim then stalled at a complementarity error of 6e-6 (``acceptable``
+#: after 76 iterations), its augmentation no longer vanishing where the QP's active
+#: set differs from the estimate.
 AUGMENT_STEPS = (
     (1.0, None),
     (1.0, 1e-4),
     (10.0, None),
     (10.0, 1e-4),
     (10.0, 1e-2),
+    (100.0, 1e-4),
 )
 
 
