@@ -19,7 +19,10 @@ instead of the full lap, starting a random distance (uniform in 10-90 % of the
 length) before the point of the track nearest the circle's centre: the same
 circles as the full-lap run with the same seed, at window placements that no
 benchmark chose.  The cold IPOPT check is then of the full lap, so its gap also
-holds what the window's pinned ends cost.
+holds what the window's pinned ends cost.  A window that is refused (the update
+reaches beyond it) or ends ``infeasible`` (its pinned exit cannot be reached) is
+followed by a full-lap replan, as a planning stack would do; both are counted, and
+the time reported for that update is the two together.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from seqlap.friction import CirclePatch
-from seqlap.planner import DEFAULT_QP, DEFAULT_SOLVER, Planner
+from seqlap.planner import CONVERGED, DEFAULT_QP, DEFAULT_SOLVER, Planner
 from seqlap.track import Track
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -96,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     if first.status not in ("optimal", "acceptable"):
         return 1
     times, failures, fallbacks, gaps = [], 0, 0, []
+    window_failures = 0  # windows refused or infeasible, replanned on the full lap
     for i in range(1, args.updates + 1):
         patch = random_patch(track, rng)
         window = None
@@ -105,8 +109,16 @@ def main(argv: list[str] | None = None) -> int:
             window = (float(track.s_m[k]) - lead, args.window)
         sol = planner.replan([patch], window=window)
         t = float(sol.stats["total_time_s"])
+        note = ""
+        if window is not None and sol.status not in CONVERGED:
+            # the map holds the patch already: the full lap from the last plan
+            refused = sol
+            sol = planner.replan(None)
+            t += float(sol.stats["total_time_s"])
+            window_failures += 1
+            note = f" after the window's {refused.status} ({refused.iterations} it)"
         times.append(t)
-        ok = sol.status in ("optimal", "acceptable")
+        ok = sol.status in CONVERGED
         failures += not ok
         fallbacks += "fallback_from" in sol.stats
         line = (
@@ -115,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{sol.iterations:4d} it {t:6.2f} s"
         )
         if window is not None:
-            line += f" (window from {lead:.0f} m before it)"
+            line += f" (window from {lead:.0f} m before it){note}"
         if args.check_every > 0 and i % args.check_every == 0:
             cold = checker.replan(planner.friction, cold=True)
             gap = sol.lap_time_s - cold.lap_time_s
@@ -126,7 +138,12 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"\n{args.updates} updates, solver {args.solver}"
         + (f"/{args.qp}" if args.solver == "sqp" else "")
-        + (f", {args.window:g} m windows" if args.window > 0 else "")
+        + (
+            f", {args.window:g} m windows ({window_failures} refused or infeasible, "
+            "then replanned on the full lap)"
+            if args.window > 0
+            else ""
+        )
         + f": failures {failures}, IPOPT fallbacks {fallbacks}; "
         f"replan time median {q[0]:.2f} s, p90 {q[1]:.2f} s, "
         f"max {q[2]:.2f} s, mean {statistics.mean(times):.2f} s"

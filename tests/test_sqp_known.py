@@ -235,7 +235,9 @@ def test_a_collapsed_trust_region_is_infeasible_only_if_the_step_vanished(circle
 def test_the_local_step_is_damped_to_the_trust_region() -> None:
     # the cold example at ds = 20 m: the collocation rows' Newton step overshoots
     # from the initial guess (measured: every trial point above the merit down to a
-    # radius of 2e-9 when it is not damped)
+    # radius of 2e-9 when it is not damped, the l1 weights then at 1e9 and the QPs
+    # failing; with the weights capped at 1e6 the undamped solve ends optimal after
+    # 214 iterations, against 72 damped)
     track = Track.example(ds_m=20.0)
     damped = Planner(track, "devbot", 1.0, fallback=False).solve()
     assert damped.status == "optimal"
@@ -254,5 +256,5 @@ def test_the_local_step_is_damped_to_the_trust_region() -> None:
             "callback": records.append,
         },
     ).solve()
-    assert undamped.status == "failed"
+    assert undamped.status != "optimal" or undamped.iterations >= 2 * damped.iterations
     assert max(r.get("local_step", 0.0) for r in records) > 1.0

@@ -62,8 +62,9 @@ PENALTY_BOOSTS = 3
 #: Iterations within which the violation must fall by 1 % while some l1 weight is at
 #: ``penalty_max`` and the QP leaves rows elastic; else the solve ends ``infeasible``
 #: (measured: a window whose pinned exit speed cannot be reached after a wet patch
-#: crawled at a violation of 1.79e-2 from iteration 90 to the limit of 300).
-INFEASIBLE_STALL_ITER = 30
+#: crawled at a violation of 1.79e-2 from iteration 90 to the limit of 300; another,
+#: at penalty_max, at 1.7e-2 with QPs of 0.06 s each).
+INFEASIBLE_STALL_ITER = 15
 #: Accepted steps in a row at the radius with a ratio between 0.25 and 0.5 (which
 #: leave the radius as it is) after which the radius is doubled all the same.
 #: Measured: on a torque-vectoring replan (Hockenheim, a 25 m circle of mu 0.6) the
@@ -103,13 +104,20 @@ class SQPOptions:
             the scaled step).
         eta: smallest ratio of actual to predicted merit reduction that accepts a step.
         penalty_init: initial l1 penalty weight; it grows with the multipliers.
+        penalty_max: cap of the l1 weights.  The multipliers of a feasible problem
+            here stay below ~1e3; the weights reach the cap only where rows cannot be
+            met.  Measured on a 500 m Berlin window whose pinned exit cannot be
+            reached after a wet patch: the weights grew x1.75 per iteration from 1e3,
+            and at 1e9 each QP took PIQP 400 iterations (1.1 s, ``inaccurate``), so
+            the solve took 94 s to end ``infeasible``; with the cap at 1e6 it took
+            4.6 s (with ``INFEASIBLE_STALL_ITER`` 15 instead of 30).
         min_eig: floor of the clipped eigenvalues of the reduced Hessian blocks.
         convexify: ``augmented`` (exact reduced Hessian plus rho*J_A'J_A of the active
             rows and bounds, neighbour-coupled P; superlinear near the solution) or
             ``clip`` (each block's eigenvalues clipped on its own: linear, rate ~0.8
             on a replan); see :mod:`seqlap.sqp.linearise`.
-        rho: first augmentation weight of ``augmented`` (grown x10 up to x1000 until
-            the QP Hessian is positive definite).
+        rho: first augmentation weight of ``augmented`` (grown up to x100 until the
+            QP Hessian is positive definite).
         soc_max: second-order corrections tried on a rejected step, each from the
             last trial point (a second one was measured to be needed in the cold
             ds = 6 m solve, where the l1 penalty is ~150 and one correction left a
@@ -187,7 +195,7 @@ class SQPOptions:
     radius_min: float = 1e-9
     eta: float = 1e-4
     penalty_init: float = 10.0
-    penalty_max: float = 1e9
+    penalty_max: float = 1e6
     min_eig: float = 1e-6
     convexify: str = "augmented"
     rho: float = 100.0
