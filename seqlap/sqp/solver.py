@@ -104,9 +104,10 @@ class SQPOptions:
             the scaled step).
         eta: smallest ratio of actual to predicted merit reduction that accepts a step.
         penalty_init: initial l1 penalty weight; it grows with the multipliers.
-        penalty_max: cap of the l1 weights.  The multipliers of a feasible problem
-            here stay below ~1e3; the weights reach the cap only where rows cannot be
-            met.  Measured on a 500 m Berlin window whose pinned exit cannot be
+        penalty_max: cap of the l1 weights.  Where the rows can be met the weights
+            stay far below it (measured: 11-13 on the Berlin replans, about 150 on
+            the cold ds = 6 m example); they reach it where rows cannot be met.
+            Measured on a 500 m Berlin window whose pinned exit cannot be
             reached after a wet patch: the weights grew x1.75 per iteration from 1e3,
             and at 1e9 each QP took PIQP 400 iterations (1.1 s, ``inaccurate``), so
             the solve took 94 s to end ``infeasible``; with the cap at 1e6 it took
