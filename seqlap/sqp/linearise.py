@@ -72,7 +72,8 @@ ACTIVE_BOUND = 1e-9
 #: one of 50 random Berlin updates (27 against 55).  rho x 1000 as well was measured
 #: too far: Hockenheim then stalled at a complementarity error of 6e-6 (``acceptable``
 #: after 76 iterations), its augmentation no longer vanishing where the QP's active
-#: set differs from the estimate.
+#: set differs from the estimate.  rho x 100 has only the entry with the shift 1e-4,
+#: so where it is needed the next linearisation starts there, shift included.
 AUGMENT_STEPS = (
     (1.0, None),
     (1.0, 1e-4),
