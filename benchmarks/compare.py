@@ -268,8 +268,7 @@ def _update_location(track: Track, update: tuple) -> float | None:
             x, y = np.mean(np.asarray(patch.vertices), axis=0)
         else:
             continue
-        k = int(np.argmin(np.hypot(track.x_m - x, track.y_m - y)))
-        return float(track.s_m[k])
+        return track.nearest_s(x, y)
     return None
 
 

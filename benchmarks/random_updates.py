@@ -104,9 +104,8 @@ def main(argv: list[str] | None = None) -> int:
         patch = random_patch(track, rng)
         window = None
         if args.window > 0:
-            k = int(np.argmin(np.hypot(track.x_m - patch.x_m, track.y_m - patch.y_m)))
             lead = rng_lead.uniform(0.1, 0.9) * args.window
-            window = (float(track.s_m[k]) - lead, args.window)
+            window = (track.nearest_s(patch.x_m, patch.y_m) - lead, args.window)
         sol = planner.replan([patch], window=window)
         t = float(sol.stats["total_time_s"])
         note = ""

@@ -193,6 +193,11 @@ class Track:
             normal_left=normal,
         )
 
+    def nearest_s(self, x_m: float, y_m: float) -> float:
+        """Arc length [m] of the grid point nearest to the point (x_m, y_m) [m], e.g.
+        where a friction patch lies along the lap (to place a window around it)."""
+        return float(self.s_m[int(np.argmin(np.hypot(self.x_m - x_m, self.y_m - y_m)))])
+
     def boundaries(self) -> tuple[FloatArray, FloatArray]:
         """The left and right boundary on the grid: two (N, 2) arrays of x, y (m)."""
         centre = np.column_stack((self.x_m, self.y_m))

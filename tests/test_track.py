@@ -349,3 +349,11 @@ def test_berlin_matches_the_readme(shared_data: Path) -> None:
     track = Track.from_csv(shared_data / "tracks" / "berlin_2018.csv")
     assert track.length_m == pytest.approx(2330.0, abs=10.0)
     assert track.n_points == round(track.length_m / 3.0)
+
+
+def test_nearest_s_finds_the_grid_point_closest_to_a_point(example: Track) -> None:
+    k = example.n_points // 3
+    # a point a little off the line along its normal still maps to that grid point
+    x, y = np.array([example.x_m[k], example.y_m[k]]) + 0.5 * example.normal_left[k]
+    assert example.nearest_s(x, y) == example.s_m[k]
+    assert example.nearest_s(example.x_m[0], example.y_m[0]) == example.s_m[0]
