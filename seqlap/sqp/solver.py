@@ -349,14 +349,20 @@ class SQPSolver:
         lo, hi = self.nlp.lbg.reshape(shape), self.nlp.ubg.reshape(shape)
         return np.maximum(lo - g, 0.0) + np.maximum(g - hi, 0.0)
 
+    def _stage_multipliers(self, lam_local: np.ndarray, lam_o: np.ndarray) -> np.ndarray:
+        """(N, n_gs) multipliers of every row of each interval from the local rows'
+        (N, n_local) and the other rows' (N, n_o)."""
+        lam = np.zeros((self.nlp.n_intervals, self.nlp.n_g_stage))
+        lam[:, self.lin.loc_r] = lam_local
+        lam[:, self.lin.oth_r] = lam_o
+        return lam
+
     def _kkt(self, lin, w: np.ndarray, lam_o: np.ndarray) -> dict[str, float]:
         """Primal, dual and complementarity residuals at w (IPOPT-style scaling)."""
         nlp = self.nlp
         n, ngs = nlp.n_intervals, nlp.n_g_stage
         nx, nu = nlp.nx, nlp.nu
-        lam = np.zeros((n, ngs))
-        lam[:, self.lin.loc_r] = lin.lam_local
-        lam[:, self.lin.oth_r] = lam_o
+        lam = self._stage_multipliers(lin.lam_local, lam_o)
         r = np.einsum("kgb,kg->kb", lin.J_full, lam) + lin.grad_dt
         r_next = lam @ self.lin.ev.j_next  # (N, nx+nu): derivative w.r.t. next X, U
         r[:, : nx + nu] += np.roll(r_next, 1, axis=0)
@@ -756,11 +762,9 @@ class SQPSolver:
         nlp, lin_ = self.nlp, self.lin
         n, ngs = nlp.n_intervals, nlp.n_g_stage
         lam_o = np.asarray(y_o).reshape(n, lin_.n_o)
-        lam = np.zeros((n, ngs))
         # the regularisation acts on the reduced variables only: grad_l is grad_dt's
         grad_l = lin.grad_dt[:, lin_.loc_v]
-        lam[:, lin_.loc_r] = local_multipliers(grad_l, lin.J_cc, lin.J_oc, lam_o)
-        lam[:, lin_.oth_r] = lam_o
+        lam = self._stage_multipliers(local_multipliers(grad_l, lin.J_cc, lin.J_oc, lam_o), lam_o)
         lo, hi = nlp.lbg.reshape(n, ngs), nlp.ubg.reshape(n, ngs)
         bound = np.where(lam > 0.0, hi, lo)
         use = np.isfinite(bound) & (lam != 0.0)
