@@ -23,6 +23,11 @@ holds what the window's pinned ends cost.  A window that is refused (the update
 reaches beyond it) or ends ``infeasible`` (its pinned exit cannot be reached) is
 followed by a full-lap replan, as a planning stack would do; both are counted, and
 the time reported for that update is the two together.
+
+With ``--window auto`` the planner places each window itself
+(``Planner.replan(..., window="auto")``: from 150 m before the intervals whose
+friction changed to at least 300 m after them) and replans the full lap when that
+window does not converge; the line says which was done.
 """
 
 from __future__ import annotations
@@ -52,6 +57,23 @@ def random_patch(track: Track, rng: np.random.Generator) -> CirclePatch:
     )
 
 
+def _window_arg(text: str) -> float | str:
+    """``--window``: ``auto`` or a length in metres (0: the full lap)."""
+    if text == "auto":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give a length in m or 'auto'") from None
+    if not value >= 0.0:
+        raise argparse.ArgumentTypeError(f"{text!r}: give a length >= 0 m or 'auto'")
+    return value
+
+
+def _window_label(window: float | str) -> str:
+    return "automatic windows" if window == "auto" else f"{window:g} m windows"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--track", default=str(DATA / "tracks" / "berlin_2018.csv"))
@@ -64,10 +86,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tyre-friction", default="reference", choices=["reference", "wheel"])
     parser.add_argument(
         "--window",
-        type=float,
+        type=_window_arg,
         default=0.0,
-        metavar="LENGTH_M",
-        help="replan each update by a window of this length around it (0: the full lap)",
+        metavar="LENGTH_M|auto",
+        help="replan each update by a window of this length around it (0: the full lap), "
+        "or by the planner's own window placement (auto)",
     )
     parser.add_argument(
         "--fallback",
@@ -103,13 +126,24 @@ def main(argv: list[str] | None = None) -> int:
     for i in range(1, args.updates + 1):
         patch = random_patch(track, rng)
         window = None
-        if args.window > 0:
+        if args.window == "auto":
+            window = "auto"
+        elif args.window > 0:
             lead = rng_lead.uniform(0.1, 0.9) * args.window
             window = (track.nearest_s(patch.x_m, patch.y_m) - lead, args.window)
         sol = planner.replan([patch], window=window)
         t = float(sol.stats["total_time_s"])
         note = ""
-        if window is not None and sol.status not in CONVERGED:
+        if window == "auto":
+            auto = sol.stats["window"]
+            if "full_lap" in auto:
+                window_failures += "attempt" in auto
+                tried = auto.get("attempt")
+                note = f" (full lap: {auto['full_lap']}"
+                note += f", {tried['iterations']} it)" if tried else ")"
+            else:
+                note = f" (window from s = {auto['s_start_m']:.0f} m, {auto['length_m']:.0f} m)"
+        elif window is not None and sol.status not in CONVERGED:
             # the map holds the patch already: the full lap from the last plan
             refused = sol
             sol = planner.replan(None)
@@ -125,7 +159,9 @@ def main(argv: list[str] | None = None) -> int:
             f"mu {patch.mu:.2f}: {sol.solver:5s} {sol.status:14s} lap {sol.lap_time_s:8.3f} s "
             f"{sol.iterations:4d} it {t:6.2f} s"
         )
-        if window is not None:
+        if window == "auto":
+            line += note
+        elif window is not None:
             line += f" (window from {lead:.0f} m before it){note}"
         if args.check_every > 0 and i % args.check_every == 0:
             cold = checker.replan(planner.friction, cold=True)
@@ -138,9 +174,9 @@ def main(argv: list[str] | None = None) -> int:
         f"\n{args.updates} updates, solver {args.solver}"
         + (f"/{args.qp}" if args.solver == "sqp" else "")
         + (
-            f", {args.window:g} m windows ({window_failures} refused or infeasible, "
+            f", {_window_label(args.window)} ({window_failures} refused or infeasible, "
             "then replanned on the full lap)"
-            if args.window > 0
+            if args.window
             else ""
         )
         + f": failures {failures}, IPOPT fallbacks {fallbacks}; "

@@ -145,21 +145,38 @@ def _add_replan_parser(sub: Any) -> None:
     )
     p.add_argument(
         "--window",
-        nargs=2,
-        type=float,
-        metavar=("S", "LENGTH"),
-        help="replan only the stretch from S over LENGTH metres, entry and exit pinned",
+        nargs="+",
+        metavar="S LENGTH | auto",
+        help="replan only the stretch from S over LENGTH metres, entry and exit pinned; "
+        "'auto': a stretch around where the friction changed, placed by the planner "
+        "(the full lap where that does not converge)",
     )
     _add_problem_arguments(p)
     p.set_defaults(func=_cmd_replan, vehicle=None)
 
 
+def _window_option(values: list[str] | None) -> tuple[float, float] | str | None:
+    """``--window S LENGTH`` or ``--window auto`` as :meth:`Planner.replan` takes it."""
+    if values is None or values == ["auto"]:
+        return None if values is None else "auto"
+    try:
+        if len(values) == 2:
+            return float(values[0]), float(values[1])
+    except ValueError:
+        pass
+    raise InputError(
+        f"--window {' '.join(values)}: give a start and a length in metres "
+        "(--window 1200 500) or --window auto"
+    )
+
+
 def _cmd_replan(args: argparse.Namespace) -> int:
     from seqlap.friction import load_scenario
 
-    scenario = load_scenario(args.scenario)
-    if args.window is not None and args.cold:
+    window = _window_option(args.window)
+    if window is not None and args.cold:
         raise InputError("--window and --cold exclude each other: a window starts from the plan")
+    scenario = load_scenario(args.scenario)
     if args.vehicle is None:
         args.vehicle = scenario.vehicle
     planner = _make_planner(args, str(scenario.track_path), scenario.friction)
@@ -173,7 +190,6 @@ def _cmd_replan(args: argparse.Namespace) -> int:
         )
     friction_before = planner.friction
     if first.status in ("optimal", "acceptable"):
-        window = tuple(args.window) if args.window is not None else None
         with _solver_output():
             sol = planner.replan(list(scenario.update), cold=args.cold, window=window)
     else:

@@ -19,7 +19,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -228,7 +228,7 @@ class Planner:
         friction: FrictionMap | float | Sequence[Any] | None = None,
         *,
         cold: bool = False,
-        window: tuple[float, float] | None = None,
+        window: tuple[float, float] | str | None = None,
     ) -> Solution:
         """Replan after a friction update.
 
@@ -247,6 +247,17 @@ class Planner:
                 An update that reaches beyond the window, where the kept plan then
                 violates the new friction's rows, gives an ``infeasible`` solution
                 at once (no solver run) whose ``stats["reason"]`` says where.
+                ``"auto"``: the planner places the window around the intervals
+                whose fitted friction differs from the plan's
+                (:func:`seqlap.window.window_around`: from 150 m before them to
+                at least 300 m after, at least 500 m long) and replans the full
+                lap instead when nothing changed, when the changes span too much
+                of the lap, when the plan was adopted (its friction unknown), or
+                when the window's replan does not converge (``infeasible``: a
+                pinned end cannot be met).
+                ``stats["window"]`` then says what was done, and for a window
+                that did not converge, ``stats["window"]["attempt"]`` its status,
+                iterations and time (counted in ``solve_time_s``).
 
         Returns:
             The new solution; ``stats`` holds ``fit_time_s`` and the total time from
@@ -260,6 +271,8 @@ class Planner:
                 new_map = self.friction.patched(tuple(friction))
             else:
                 new_map = _as_friction(friction)
+            if isinstance(window, str) and window != "auto":
+                raise InputError(f"window={window!r}: give (s_start_m, length_m) or 'auto'")
             params, fit_time = self._fit(new_map)
             if window is not None:
                 if self._last is None or cold:
@@ -267,7 +280,10 @@ class Planner:
                         "a windowed replan starts from the current plan: call solve() first, "
                         "and do not combine window with cold"
                     )
-                sol = self._run_window(params, window, fit_time_s=fit_time, t_start=t_start)
+                if window == "auto":
+                    sol = self._run_auto_window(params, fit_time_s=fit_time, t_start=t_start)
+                else:
+                    sol = self._run_window(params, window, fit_time_s=fit_time, t_start=t_start)
                 self._accept(new_map, params, sol)
                 return sol
             if cold or self._last is None:
@@ -352,6 +368,43 @@ class Planner:
         )
         return self._solution(
             params, w, res, lam_g, stats, self.solver_name, self.qp_name, res.solve_time_s
+        )
+
+    def _run_auto_window(self, params, *, fit_time_s: float, t_start: float) -> Solution:
+        """``replan(..., window="auto")``: a window around the intervals whose friction
+        parameters differ from the plan's, or the full lap (see :meth:`replan`)."""
+        from seqlap.window import window_around
+
+        last = self._last
+        if self._last_params is None:  # an adopted plan: its friction is not known
+            changed, why = None, "the plan's friction is not known (adopted)"
+            span = None
+        else:
+            changed = np.any(params != self._last_params, axis=1)
+            span = window_around(changed, self.nlp.ds_m)
+            why = "no friction changed" if not changed.any() else "the changes span too much"
+        if span is None:
+            sol = self._run(params, last.w, last.lam_g, fit_time_s=fit_time_s, t_start=t_start)
+            return replace(sol, stats={**sol.stats, "window": {"auto": True, "full_lap": why}})
+        sol = self._run_window(params, span, fit_time_s=fit_time_s, t_start=t_start)
+        if sol.status in CONVERGED:
+            info = {**sol.stats["window"], "auto": True}
+            return replace(sol, stats={**sol.stats, "window": info})
+        attempt = {
+            "s_start_m": span[0],
+            "length_m": span[1],
+            "status": sol.status,
+            "iterations": sol.iterations,
+            "solve_time_s": sol.solve_time_s,
+            "reason": sol.stats.get("reason"),
+        }
+        log.info("window %s; replanning the full lap", sol.status)
+        full = self._run(params, last.w, last.lam_g, fit_time_s=fit_time_s, t_start=t_start)
+        info = {"auto": True, "full_lap": f"the window ended {sol.status}", "attempt": attempt}
+        return replace(
+            full,
+            stats={**full.stats, "window": info},
+            solve_time_s=full.solve_time_s + sol.solve_time_s,
         )
 
     def _violated_outside(

@@ -44,6 +44,20 @@ from seqlap.errors import InputError
 
 #: Fewest intervals a window may have.
 MIN_WINDOW_INTERVALS = 5
+#: ``Planner.replan(..., window="auto")`` (:func:`window_around`): the window starts
+#: AUTO_LEAD_M before the first interval whose friction changed, ends at least
+#: AUTO_TAIL_M after the last, and is at least AUTO_MIN_LENGTH_M long.  Measured on
+#: the Berlin wet-apex window (500 m): started 50-350 m before the patch it takes 6
+#: iterations and 0.22-0.25 s; with the patch 100 m before the pinned exit 41
+#: iterations and 1.3 s, 60 m before it 19 iterations, 1.35 s and a lap 0.30 s
+#: slower (the exit pinned where the car has not yet regained the plan's speed).  The lead
+#: leaves room to brake for the patch; the tail to get back to the plan's speed.
+AUTO_LEAD_M = 150.0
+AUTO_TAIL_M = 300.0
+AUTO_MIN_LENGTH_M = 500.0
+#: Largest share of the lap an automatic window may cover; beyond it the full lap
+#: is replanned (a window that long saves little and pins more).
+AUTO_MAX_SHARE = 0.5
 
 
 @dataclass
@@ -160,6 +174,39 @@ class Window:
         if "gamma_y" in full.model.controls:
             cols.remove(full.nx + full.model.controls.index("gamma_y"))
         return np.array(cols, dtype=int)
+
+
+def window_around(
+    changed: np.ndarray,
+    ds_m: float,
+    lead_m: float = AUTO_LEAD_M,
+    tail_m: float = AUTO_TAIL_M,
+    min_length_m: float = AUTO_MIN_LENGTH_M,
+    max_share: float = AUTO_MAX_SHARE,
+) -> tuple[float, float] | None:
+    """The window ``(s_start_m, length_m)`` around the intervals ``changed`` (N,) bool
+    of a closed lap of N intervals of ``ds_m`` metres: from ``lead_m`` before the
+    first changed interval to at least ``tail_m`` after the last, at least
+    ``min_length_m`` long.  Changes in several places are covered by one window, the
+    shortest arc of the lap that holds them all (it may cross the start line, and
+    then starts at a negative s).  None when nothing changed or the window would
+    cover more than ``max_share`` of the lap."""
+    changed = np.asarray(changed, dtype=bool)
+    n = changed.size
+    idx = np.flatnonzero(changed)
+    if idx.size == 0:
+        return None
+    # the covering arc starts after the largest run of unchanged intervals (cyclic)
+    gaps = np.diff(np.concatenate([idx, [idx[0] + n]]))
+    j = int(np.argmax(gaps))
+    first = int(idx[(j + 1) % idx.size])
+    last = int(idx[j])
+    extent_m = (((last - first) % n) + 1) * ds_m
+    length_m = max(min_length_m, lead_m + extent_m + tail_m)
+    if length_m > max_share * n * ds_m:
+        return None
+    s_start = first * ds_m - lead_m
+    return float(s_start), float(length_m)
 
 
 def make_window(nlp: CollocationNLP, s_start_m: float, length_m: float) -> Window:

@@ -138,6 +138,22 @@ def test_replan_scenario(tmp_path: Path) -> None:
     assert second["lap_time_s"] > first["lap_time_s"]
     # the replan's time counts the refit as well as the solve
     assert second["solve_time_s"] >= second["optimiser_time_s"] + second["fit_time_s"] - 1e-9
+    # the planner's own window around the patch
+    auto_path = tmp_path / "auto.json"
+    argv = ["replan", str(path), "--ds", "10", "--solver", "ipopt", "--quiet"]
+    assert main([*argv, "--window", "auto", "--summary", str(auto_path)]) == 0
+    auto = json.loads(auto_path.read_text())["replan"]
+    assert auto["status"] == "optimal" and auto["window"]["auto"] is True
+    assert auto["window"]["length_m"] >= 500.0
+    assert auto["lap_time_s"] == pytest.approx(second["lap_time_s"], abs=0.05)
+
+
+@pytest.mark.parametrize("window", [["everywhere"], ["100"], ["100", "a"], ["1", "2", "3"]])
+def test_a_bad_window_option_is_one_line_and_exit_2(window, capsys) -> None:
+    # checked before the scenario is read
+    assert main(["replan", "no_scenario.json", "--window", *window, "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"--window {' '.join(window)}:" in err and "auto" in err
 
 
 def test_plan_defaults_to_the_sqp_with_piqp(tmp_path) -> None:

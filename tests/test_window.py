@@ -11,7 +11,7 @@ from seqlap.errors import InputError
 from seqlap.friction import CirclePatch, FrictionMap
 from seqlap.planner import Planner, _circular_runs
 from seqlap.track import Track
-from seqlap.window import make_window
+from seqlap.window import make_window, window_around
 
 
 @pytest.fixture(scope="module")
@@ -96,6 +96,73 @@ def test_a_window_whose_pinned_exit_cannot_be_reached_is_infeasible(planned) -> 
         assert planner.last is first
     # the SQP says so (it crawled to its iteration limit before the stall rule)
     assert statuses == {"sqp": "infeasible", "ipopt": "infeasible"}
+
+
+def test_an_automatic_window_covers_the_change_with_lead_and_tail() -> None:
+    changed = np.zeros(100, dtype=bool)
+    assert window_around(changed, 10.0) is None  # nothing changed
+    changed[40:43] = True  # s = 400-430 m
+    assert window_around(changed, 10.0, lead_m=150.0, tail_m=300.0, min_length_m=0.0) == (
+        250.0,
+        480.0,
+    )
+    assert window_around(changed, 10.0, min_length_m=500.0)[1] == 500.0
+    # two changes: one window over both, the shorter way round (across the start)
+    changed[:] = False
+    changed[[2, 97]] = True
+    start, length = window_around(changed, 10.0, lead_m=50.0, tail_m=50.0, min_length_m=0.0)
+    assert (start, length) == (920.0, 160.0)  # from s = 970 - 50 over 970..1030 + 50
+    # too much of the lap: None (the planner replans the full lap)
+    changed[[2, 50]] = True
+    assert window_around(changed, 10.0, max_share=0.5) is None
+
+
+def test_replan_with_an_automatic_window(planned) -> None:
+    planner, first, patch, s_patch = planned
+    _back_to(planner, first)
+    # an adopted plan's friction is not known: the full lap
+    adopted = planner.replan(patch, window="auto")
+    assert adopted.stats["window"]["full_lap"] == "the plan's friction is not known (adopted)"
+    # the planner's own plan (mu = 1): a window around the patch
+    _back_to(planner, first)
+    assert planner.replan(None).status == "optimal"
+    sol = planner.replan(patch, window="auto")
+    assert sol.status == "optimal" and sol.max_violation <= 1e-6
+    info = sol.stats["window"]
+    assert info["auto"] and "full_lap" not in info
+    # the window holds the patch, 150 m of lead before it and at least 300 m after it
+    lead = (s_patch - info["s_start_m"]) % planner.track.length_m
+    assert 150.0 < lead < 150.0 + 2 * 25.0 + planner.nlp.ds_m
+    assert info["m"] * planner.nlp.ds_m - lead >= 300.0
+    # the same lap as a window placed by hand there
+    _back_to(planner, first)
+    by_hand = planner.replan(patch, window=(info["s_start_m"], info["length_m"]))
+    assert by_hand.lap_time_s == pytest.approx(sol.lap_time_s, abs=1e-6)
+    # a change all over the lap: the full lap, and the solution says so
+    full = planner.replan(0.9, window="auto")
+    assert full.status == "optimal"
+    assert full.stats["window"] == {"auto": True, "full_lap": "the changes span too much"}
+    with pytest.raises(InputError, match="auto"):
+        planner.replan(patch, window="everywhere")
+
+
+def test_an_automatic_window_that_fails_is_followed_by_the_full_lap(planned, monkeypatch) -> None:
+    ipopt, first, _, _ = planned
+    sqp = Planner(ipopt.track, "devbot", 1.0, fallback=False)
+    # the window of the pinned-exit test above, as if the planner had placed it
+    k = int(np.argmax(first.ax_mps2))
+    patch = [CirclePatch(float(first.x_m[k]), float(first.y_m[k]), 15.0, 0.3)]
+    window = (float(ipopt.track.s_m[k]) - 150.0, 195.0)
+    monkeypatch.setattr("seqlap.window.window_around", lambda *a, **k: window)
+    _back_to(sqp, first)
+    assert sqp.replan(None).status == "optimal"  # a plan of its own (friction known)
+    sol = sqp.replan(patch, window="auto")
+    assert sol.status == "optimal" and sol.max_violation <= 1e-6
+    info = sol.stats["window"]
+    assert info["full_lap"] == "the window ended infeasible"
+    assert info["attempt"]["status"] == "infeasible"
+    assert sol.solve_time_s > info["attempt"]["solve_time_s"] > 0.0
+    assert sqp.last is sol
 
 
 def test_violated_stretches_are_runs_on_a_closed_lap() -> None:
