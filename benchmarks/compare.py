@@ -12,7 +12,10 @@ bar figure of the times.  Cases:
   solves the updated problem cold, the reference for the lap-time difference;
   ``sqp-* (own plan)`` replans from the SQP's own cold plan of the first friction
   instead (what a planner that plans and replans with the SQP does), full lap and
-  window.
+  window.  The window rows replan the window that ``Planner.replan(...,
+  window="auto")`` places (:func:`seqlap.window.window_around`: from 150 m before
+  the intervals whose friction changed, at least 500 m); a change all over the lap
+  (the rain onset) has none.
 
 Times are medians of ``--repeats`` runs (default 3) of the same solve, measured
 back to back in one process; a replan's time runs from the update's arrival to
@@ -56,7 +59,6 @@ from seqlap.friction import (
     CirclePatch,
     FrictionBasis,
     FrictionMap,
-    PolygonPatch,
     load_friction_files,
     load_scenario,
 )
@@ -65,14 +67,12 @@ from seqlap.model import build_model
 from seqlap.sqp.solver import SQPOptions, SQPSolver
 from seqlap.track import Track
 from seqlap.vehicle import load_vehicle
-from seqlap.window import make_window
+from seqlap.window import make_window, window_around
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 RESULTS = ROOT / "benchmarks" / "results"
 SQP_BACKENDS = ("osqp", "clarabel", "piqp", "cvxpy")
-WINDOW_LENGTH_M = 500.0  # windowed replans: this stretch, starting this far before the update
-WINDOW_LEAD_M = 150.0
 
 
 @dataclass
@@ -192,13 +192,15 @@ def replan_rows(
     rows.append(_quality(row, prob.nlp, res.w, p1, cold.w))
     # the SQP's own cold plans of the first friction (the 'own plan' rows)
     owns = {name: s.solve(p0, initial_guess(prob.nlp, p0)) for name, s in prob.sqp.items()}
-    centre = _update_location(prob.track, update)
-    if centre is not None:
-        win = make_window(prob.nlp, centre - WINDOW_LEAD_M, WINDOW_LENGTH_M)
+    # the window a planner places itself (Planner.replan(..., window="auto")); none
+    # for a change all over the lap
+    span = window_around(np.any(p1 != p0, axis=1), prob.nlp.ds_m)
+    if span is not None:
+        win = make_window(prob.nlp, *span)
         lam_x = np.asarray(first.lam_x).reshape(prob.nlp.n_intervals, prob.nlp.n_blk)
         ipopt_win = IpoptSolver(win.nlp, compiled=False)
         # row label: (solve, setup, plan the window is cut from)
-        win_label = f"-window {WINDOW_LENGTH_M:.0f} m"
+        win_label = f"-window {win.length_m:.0f} m"
         runs = {
             "ipopt" + win_label: (
                 lambda p, w0, lam0: ipopt_win.solve(p, w0, lam0, lam_x[win.blocks].ravel()),
@@ -257,19 +259,6 @@ def replan_rows(
             row = Row(case, label, _status(r), lap, r.iterations, t, lap - ref)
             rows.append(_quality(row, prob.nlp, r.w, p1, cold.w))
     return rows
-
-
-def _update_location(track: Track, update: tuple) -> float | None:
-    """Arc length [m] of the track point nearest the first local patch, or None."""
-    for patch in update:
-        if isinstance(patch, CirclePatch):
-            x, y = patch.x_m, patch.y_m
-        elif isinstance(patch, PolygonPatch):
-            x, y = np.mean(np.asarray(patch.vertices), axis=0)
-        else:
-            continue
-        return track.nearest_s(x, y)
-    return None
 
 
 def _ratios(rows: list[Row]) -> None:
