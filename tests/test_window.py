@@ -94,7 +94,8 @@ def test_a_window_whose_pinned_exit_cannot_be_reached_is_infeasible(planned) -> 
         statuses[planner.solver_name] = sol.status
         assert sol.max_violation > 1e-2
         assert planner.last is first
-    # the SQP says so (it crawled to its iteration limit before the stall rule)
+    # the SQP says so (by the stall rule: the violation at the l1 cap fell by less
+    # than 10 % in 15 iterations; 42 iterations, 1.3 s)
     assert statuses == {"sqp": "infeasible", "ipopt": "infeasible"}
 
 

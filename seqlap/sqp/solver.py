@@ -59,12 +59,17 @@ LOCAL_STEP_NEGLIGIBLE = 1e-6
 #: Times the l1 weight is raised tenfold (and the radius reset) when the trust region
 #: collapses at an infeasible point, before the solve ends there.
 PENALTY_BOOSTS = 3
-#: Iterations within which the violation must fall by 1 % while some l1 weight is at
-#: ``penalty_max`` and the QP leaves rows elastic; else the solve ends ``infeasible``
-#: (measured: a window whose pinned exit speed cannot be reached after a wet patch
-#: crawled at a violation of 1.79e-2 from iteration 90 to the limit of 300; another,
-#: at penalty_max, at 1.7e-2 with QPs of 0.06 s each).
+#: Iterations within which the violation must fall to INFEASIBLE_PROGRESS of its
+#: value while some l1 weight is at ``penalty_max`` and the QP leaves rows elastic;
+#: else the solve ends ``infeasible`` (measured: a window whose pinned exit speed
+#: cannot be reached after a wet patch crawled at a violation of 1.79e-2 from
+#: iteration 90 to the limit of 300; another, at penalty_max, at 1.7e-2 with QPs of
+#: 0.06 s each).  With 0.99 (1 % in 15 iterations) the example's window of
+#: ``test_window.py`` that cannot reach its pinned exit crawled from a violation of
+#: 4.50e-2 at the cap (iteration 27) to 4.04e-2 at iteration 82, about 1 % every 8
+#: iterations, before it ended ``infeasible``.
 INFEASIBLE_STALL_ITER = 15
+INFEASIBLE_PROGRESS = 0.9
 #: Accepted steps in a row at the radius with a ratio between 0.25 and 0.5 (which
 #: leave the radius as it is) after which the radius is doubled all the same.
 #: Measured: on a torque-vectoring replan (Hockenheim, a 25 m circle of mu 0.6) the
@@ -598,7 +603,7 @@ class SQPSolver:
                 or kkt["primal"] <= opt.acceptable_primal
             ):
                 stall = None
-            elif stall is None or kkt["primal"] < 0.99 * stall[1]:
+            elif stall is None or kkt["primal"] < INFEASIBLE_PROGRESS * stall[1]:
                 stall = (it, kkt["primal"])
             elif it - stall[0] >= INFEASIBLE_STALL_ITER:
                 stalled = True
@@ -806,8 +811,9 @@ class SQPSolver:
         trust region collapsed (that says nothing about the NLP: the elastic QP is
         always feasible); ``infeasible`` when the merit could not be reduced any more
         at a point that violates the rows (a minimiser of the l1 merit that is not
-        feasible), or when ``stalled``: the violation stopped falling with the l1
-        weights at their cap and the linearised rows unmet (``INFEASIBLE_STALL_ITER``);
+        feasible), or when ``stalled``: with the l1 weights at their cap and the
+        linearised rows unmet, the violation fell by less than 10 % in
+        ``INFEASIBLE_STALL_ITER`` iterations (``INFEASIBLE_PROGRESS``);
         else ``max_iterations``.
 
         ``local_step`` is the largest entry of the condensed local step (the Newton
