@@ -377,8 +377,7 @@ class Planner:
 
         last = self._last
         if self._last_params is None:  # an adopted plan: its friction is not known
-            changed, why = None, "the plan's friction is not known (adopted)"
-            span = None
+            span, why = None, "the plan's friction is not known (adopted)"
         else:
             changed = np.any(params != self._last_params, axis=1)
             span = window_around(changed, self.nlp.ds_m)

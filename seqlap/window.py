@@ -30,6 +30,10 @@ others within the machine's noise).
 
 The window's objective is the time over blocks 0 .. m plus the regularisation on
 them; the lap time of the stitched solution is evaluated on the full NLP.
+
+:func:`window_around` places a window around the intervals where the friction
+changed, with room before them to brake and after them to regain the plan's speed
+(``Planner.replan(..., window="auto")``).
 """
 
 from __future__ import annotations
