@@ -103,7 +103,8 @@ class OSQPBackend(QPBackend):
             self._solver.update(q=qp.c, l=l, u=u, Px=qp.P.data, Ax=A.data)
         if z0 is not None:
             self._solver.warm_start(x=z0, y=y0 if y0 is not None else None)
-        res = self._solver.solve()
+        # the status says what went wrong (OSQP's future default raises instead)
+        res = self._solver.solve(raise_error=False)
         elapsed = time.perf_counter() - t0
         status = _osqp_status(res.info.status)
         z = np.asarray(res.x, dtype=float)
