@@ -22,5 +22,8 @@ def test_library_example_runs(capsys) -> None:
     exec(compile(blocks[0], str(README), "exec"), namespace)
     assert namespace["plan"].status == "optimal"
     assert len(namespace["published"]) == 1
+    # the example's local patch was replanned by a window, as the README says
+    window = namespace["planner"].last.stats["window"]
+    assert window["auto"] and "full_lap" not in window
     out = capsys.readouterr().out
     assert "from update to plan" in out
