@@ -376,10 +376,10 @@ class Planner:
         from seqlap.window import window_around
 
         last = self._last
-        if self._last_params is None:  # an adopted plan: its friction is not known
+        changed = self._changed_intervals(params)
+        if changed is None:
             span, why = None, "the plan's friction is not known (adopted)"
         else:
-            changed = np.any(params != self._last_params, axis=1)
             span = window_around(changed, self.nlp.ds_m)
             why = "no friction changed" if not changed.any() else "the changes span too much"
         if span is None:
@@ -406,6 +406,14 @@ class Planner:
             solve_time_s=full.solve_time_s + sol.solve_time_s,
         )
 
+    def _changed_intervals(self, params: np.ndarray) -> np.ndarray | None:
+        """(N,) mask of the intervals whose friction parameters in ``params`` (N, n_p)
+        differ from those the current plan was made with; None when those are not
+        known (an adopted plan)."""
+        if self._last_params is None:
+            return None
+        return np.any(params != self._last_params, axis=1)
+
     def _violated_outside(
         self, win, params, last: Solution, fit_time_s: float, t_start: float
     ) -> Solution | None:
@@ -416,9 +424,9 @@ class Planner:
         solver's primal tolerance and the plan's own largest violation.  Only
         intervals whose friction parameters differ from the plan's are evaluated
         (none, for an update inside the window: the lap's rows cost 13 ms on Berlin)."""
-        changed = np.ones(self.nlp.n_intervals, dtype=bool)
-        if self._last_params is not None:
-            changed = np.any(params != self._last_params, axis=1)
+        changed = self._changed_intervals(params)
+        if changed is None:  # the plan's friction is not known: check every interval
+            changed = np.ones(self.nlp.n_intervals, dtype=bool)
         changed[win.blocks[: win.m]] = False
         if not changed.any():
             return None
