@@ -157,8 +157,10 @@ def _add_replan_parser(sub: Any) -> None:
 
 def _window_option(values: list[str] | None) -> tuple[float, float] | str | None:
     """``--window S LENGTH`` or ``--window auto`` as :meth:`Planner.replan` takes it."""
-    if values is None or values == ["auto"]:
-        return None if values is None else "auto"
+    if values is None:
+        return None
+    if values == ["auto"]:
+        return "auto"
     try:
         if len(values) == 2:
             return float(values[0]), float(values[1])

@@ -54,8 +54,9 @@ MIN_WINDOW_INTERVALS = 5
 #: the Berlin wet-apex window (500 m): started 50-350 m before the patch it takes 6
 #: iterations and 0.22-0.25 s; with the patch 100 m before the pinned exit 41
 #: iterations and 1.3 s, 60 m before it 19 iterations, 1.35 s and a lap 0.30 s
-#: slower (the exit pinned where the car has not yet regained the plan's speed).  The lead
-#: leaves room to brake for the patch; the tail to get back to the plan's speed.
+#: slower (the exit pinned where the car has not yet regained the plan's speed).
+#: The lead leaves room to brake for the patch; the tail to get back to the plan's
+#: speed.
 AUTO_LEAD_M = 150.0
 AUTO_TAIL_M = 300.0
 AUTO_MIN_LENGTH_M = 500.0
