@@ -358,17 +358,16 @@ class Planner:
                 lam_x_new = lam_x_new.ravel()
             stats["lam_x"] = lam_x_new
         w, lam_g = win.stitch(last.w, last.lam_g, res.w, res.lam_g)
-        total = time.perf_counter() - t_start
         stats.update(
             {
                 "fit_time_s": fit_time_s,
-                "total_time_s": total,
                 "window": {"s_start_m": win.s_start_m, "length_m": win.length_m, "m": win.m},
             }
         )
         return self._solution(
-            params, w, res, lam_g, stats, self.solver_name, self.qp_name, res.solve_time_s
-        )
+            params, w, res, lam_g, stats, self.solver_name, self.qp_name, res.solve_time_s,
+            t_start,
+        )  # fmt: skip
 
     def _run_auto_window(self, params, *, fit_time_s: float, t_start: float) -> Solution:
         """``replan(..., window="auto")``: a window around the intervals whose friction
@@ -473,10 +472,9 @@ class Planner:
         with ``reason`` in its stats (and the log)."""
         log.info("infeasible: %s", reason)
         stats = {"reason": reason, "fit_time_s": fit_time_s}
-        stats["total_time_s"] = time.perf_counter() - t_start
         lam_g = np.zeros(self.nlp.n_g) if lam is None else lam
         return self._solution(
-            params, w, _NOT_RUN, lam_g, stats, self.solver_name, self.qp_name, 0.0
+            params, w, _NOT_RUN, lam_g, stats, self.solver_name, self.qp_name, 0.0, t_start
         )
 
     def _run(self, params, w0, lam, *, fit_time_s: float, t_start: float) -> Solution:
@@ -508,9 +506,8 @@ class Planner:
         else:
             res, lam_g, stats = self._ipopt_run(self._solver, params, w0, lam)
             solve_time_s = res.solve_time_s
-        total = time.perf_counter() - t_start
-        stats.update({"fit_time_s": fit_time_s, "total_time_s": total})
-        return self._solution(params, res.w, res, lam_g, stats, solver, qp, solve_time_s)
+        stats["fit_time_s"] = fit_time_s
+        return self._solution(params, res.w, res, lam_g, stats, solver, qp, solve_time_s, t_start)
 
     def _ipopt_run(self, ipopt, params, w0, lam) -> tuple[Any, np.ndarray, dict[str, Any]]:
         """IPOPT from ``w0``: warm (primal-dual) when the last plan has IPOPT's bound
@@ -539,10 +536,14 @@ class Planner:
         solver: str,
         qp: str | None,
         solve_time_s: float,
+        t_start: float,
     ) -> Solution:
         """The immutable Solution of a solver result ``res`` at the lap's primal ``w``,
-        made by ``solver`` (with QP back end ``qp``) in ``solve_time_s``."""
-        return make_solution(
+        made by ``solver`` (with QP back end ``qp``) in ``solve_time_s``, for a
+        replan that began at ``t_start`` (``time.perf_counter()``):
+        ``stats["total_time_s"]`` counts to the finished Solution (on Berlin its
+        evaluation of the whole lap takes about 20 ms)."""
+        sol = make_solution(
             self.nlp,
             params,
             w,
@@ -558,6 +559,9 @@ class Planner:
             stats=stats,
             vehicle_name=self.vehicle.name,
         )
+        # the Solution is this planner's own until returned: stamp its total here
+        sol.stats["total_time_s"] = time.perf_counter() - t_start
+        return sol
 
 
 def _circular_runs(indices: np.ndarray, n: int) -> list[tuple[int, int]]:

@@ -245,7 +245,6 @@ def make_solution(
     w = np.asarray(w, dtype=float).ravel()
     _check_inputs(nlp, params, w, track)
     model = nlp.model
-    n = nlp.n_intervals
     at_w = nlp.evaluate(w, params)
     dt, objective, lap_time = at_w["dt"], at_w["f"], at_w["lap_time"]
     max_violation = max(at_w["violation"])
@@ -255,10 +254,7 @@ def make_solution(
     mu_ref = params[:, DEGREE + 1 : DEGREE + 5]
     mu_wheel = np.asarray(friction.mu(parts["n"]), dtype=float)
     mu_tyre = mu_ref if nlp.tyre_friction == "reference" else mu_wheel
-    fx, fy, fz, ax, ay, gamma_y = (
-        np.asarray(out) for out in model.outputs.map(n)(x.T, u.T, mu_tyre.T)
-    )
-    fx, fy, fz = fx.T, fy.T, fz.T
+    fx, fy, fz, ax, ay, gamma_y = nlp.model_outputs(x, u, mu_tyre)
     capacity = mu_wheel * fz
     positive = capacity > 0.0
     kamm = np.full_like(capacity, np.nan)
@@ -377,7 +373,7 @@ def forward_check(
     n, nx, ds = nlp.n_intervals, nlp.nx, nlp.ds_m
     parts = nlp.unpack(w)
     u = parts["u"]
-    dt = np.asarray(nlp.functions()["dt"](w, nlp.flat_parameters(params))).ravel()
+    dt = nlp.stage_values(w, params)[0]
     lap_time_coll = float(np.sum(dt))
     t_coll = np.concatenate([[0.0], np.cumsum(dt)])  # (N+1,) at s_0 .. s_N
 

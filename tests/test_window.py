@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import time
 
 import numpy as np
 import pytest
@@ -164,6 +165,29 @@ def test_an_automatic_window_that_fails_is_followed_by_the_full_lap(planned, mon
     assert info["attempt"]["status"] == "infeasible"
     assert sol.solve_time_s > info["attempt"]["solve_time_s"] > 0.0
     assert sqp.last is sol
+
+
+def test_total_time_counts_the_finished_solution(planned, monkeypatch) -> None:
+    """``total_time_s`` runs to the returned Solution, including its evaluation of
+    the lap (made slow here), for a full-lap and a windowed replan."""
+    import seqlap.planner as planner_module
+
+    planner, first, patch, s_patch = planned
+    made = planner_module.make_solution
+
+    def slow(*args, **kwargs):
+        time.sleep(1.0)
+        return made(*args, **kwargs)
+
+    monkeypatch.setattr(planner_module, "make_solution", slow)
+    for window in (None, (s_patch - 150.0, 350.0)):
+        _back_to(planner, first)
+        t0 = time.perf_counter()
+        sol = planner.replan(patch, window=window)
+        waited = time.perf_counter() - t0
+        assert sol.status == "optimal"
+        # only the return is left uncounted (without the fix the second is missing)
+        assert waited - 0.5 < sol.stats["total_time_s"] <= waited
 
 
 def test_violated_stretches_are_runs_on_a_closed_lap() -> None:

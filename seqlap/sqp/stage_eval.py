@@ -27,6 +27,8 @@ import threading
 import casadi as ca
 import numpy as np
 
+from seqlap.mapped import Mapped
+
 log = logging.getLogger(__name__)
 
 _JIT_OPTIONS = {
@@ -90,30 +92,6 @@ def _compiled_stage(stage: ca.Function, compiled: bool):
         return _stage_level(stage, compiled=False)
 
 
-class _Mapped:
-    """A stage function mapped over n intervals, evaluated in place.
-
-    Inputs are (n, size) C-ordered arrays (a column of CasADi's (size, n) matrix
-    is one interval, which is exactly a row of numpy's), outputs likewise.
-    """
-
-    def __init__(self, fn: ca.Function, n: int, threads: int):
-        mapped = fn.map(n, "thread", threads) if threads > 1 else fn.map(n)
-        self._buf, self._eval = mapped.buffer()
-        self.args = [np.zeros((n, fn.size1_in(i))) for i in range(fn.n_in())]
-        self.res = [np.zeros((n, fn.nnz_out(j))) for j in range(fn.n_out())]
-        for i, a in enumerate(self.args):
-            self._buf.set_arg(i, memoryview(a))
-        for j, r in enumerate(self.res):
-            self._buf.set_res(j, memoryview(r))
-
-    def __call__(self, *inputs: np.ndarray) -> list[np.ndarray]:
-        for a, x in zip(self.args, inputs, strict=True):
-            np.copyto(a, x)
-        self._eval()
-        return [r.copy() for r in self.res]
-
-
 class StageEvaluator:
     """The interval functions of one NLP (n intervals), compiled and evaluated in place.
 
@@ -137,10 +115,9 @@ class StageEvaluator:
         self._j_flat = jr * self.nb + jc
         self._h_flat = hr * self.nb + hc
         self.n = n
-        self._values = _Mapped(fns["values"], n, threads)
-        self._jac = _Mapped(fns["jac"], n, threads)
-        self._hess = _Mapped(fns["hess"], n, threads)
-        self._lock = threading.Lock()
+        self._values = Mapped(fns["values"], n, threads)
+        self._jac = Mapped(fns["jac"], n, threads)
+        self._hess = Mapped(fns["hess"], n, threads)
 
     def _next(self, Y: np.ndarray):
         Yn = np.roll(Y, -1, axis=0)
@@ -148,22 +125,19 @@ class StageEvaluator:
 
     def values(self, Y: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Interval times (n,) [s] and rows (n, n_gs) of blocks Y (n, nb), parameters P."""
-        with self._lock:
-            dt, g = self._values(Y, *self._next(Y), P)
+        dt, g = self._values(Y, *self._next(Y), P)
         return dt[:, 0], g
 
     def jacobian(self, Y: np.ndarray, P: np.ndarray):
         """(dt (n,), g (n, n_gs), grad_dt (n, nb), J (n, n_gs, nb) dense)."""
-        with self._lock:
-            dt, g, gdt, jnz = self._jac(Y, *self._next(Y), P)
+        dt, g, gdt, jnz = self._jac(Y, *self._next(Y), P)
         J = np.zeros((self.n, self.ngs * self.nb))
         J[:, self._j_flat] = jnz
         return dt[:, 0], g, gdt, J.reshape(self.n, self.ngs, self.nb)
 
     def hessian(self, Y: np.ndarray, P: np.ndarray, lam: np.ndarray) -> np.ndarray:
         """(n, nb, nb) Hessians of dt_k + lam_k'g_k w.r.t. y_k; lam (n, n_gs)."""
-        with self._lock:
-            (hnz,) = self._hess(Y, P, lam)
+        (hnz,) = self._hess(Y, P, lam)
         H = np.zeros((self.n, self.nb * self.nb))
         H[:, self._h_flat] = hnz
         return H.reshape(self.n, self.nb, self.nb)
