@@ -244,7 +244,7 @@ def plot_solution(solution: Any, track: Track, path: str | Path, friction: Any =
     if friction is not None:
         _draw_friction(
             fig, ax_map, track, friction, cmap="Blues_r",
-            colorbar={"location": "left", "shrink": 0.8, "pad": 0.01},
+            colorbar={"location": "bottom", "shrink": 0.5, "pad": 0.02, "aspect": 40},
         )  # fmt: skip
     _draw_edges(ax_map, track)
     lines = _speed_line(ax_map, solution, norm, cmap)
