@@ -72,7 +72,7 @@ def test_warm_replan_converges_superlinearly_to_ipopt(setup) -> None:
     # every QP went through the active-set layer, and near the solution it solved
     # them from the last active set without the back end
     layer = res.qp_layer
-    assert layer["warm"] + layer["rounds"] + layer["inner"] >= res.iterations
+    assert layer["warm"] + layer["rounds"] + layer["local"] + layer["inner"] >= res.iterations
     assert layer["warm"] + layer["rounds"] >= 1
 
 

@@ -17,6 +17,8 @@ finds only the second from a grid of cold starts, and no SQP lap may be slower.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -158,6 +160,21 @@ def test_sqp_starts_from_an_infeasible_linearisation(circle, steady_laps) -> Non
     assert res.status == "optimal"
     assert max(nlp.violation(res.w, params)) <= 1e-6
     _assert_steady(circle, res.w, steady_laps)
+
+
+def test_a_warm_start_begins_with_the_warm_radius(circle) -> None:
+    nlp, params = circle.nlp, circle._params
+    w0 = initial_guess(nlp, params)
+    options = SQPOptions(radius_init=0.8, radius_warm=0.3)
+    cold_log: list[dict] = []
+    cold = SQPSolver(nlp, replace(options, callback=cold_log.append)).solve(params, w0)
+    assert cold.status == "optimal"
+    warm_log: list[dict] = []
+    # the guess with a plan's multipliers: a warm start
+    warm = SQPSolver(nlp, replace(options, callback=warm_log.append)).solve(params, w0, cold.lam_g)
+    assert warm.status == "optimal"
+    assert cold_log[0]["radius"] == 0.8
+    assert warm_log[0]["radius"] == 0.3
 
 
 def test_a_time_limit_ends_the_solve_as_an_iteration_limit_does(circle) -> None:
