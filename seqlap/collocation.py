@@ -522,8 +522,8 @@ class CollocationNLP:
         vector ``w`` (n_w,) with stage parameters ``params`` (N, n_p): the stage
         function mapped over the intervals on two threads and evaluated in place
         (:class:`seqlap.mapped.Mapped`), the same numbers as :meth:`functions` give.
-        Measured on Berlin (776 intervals): 9-11 ms, against 24 ms for the whole-NLP
-        function of :meth:`functions`."""
+        Measured on Berlin (776 intervals): 9-16 ms, against 18-24 ms for the
+        whole-NLP function of :meth:`functions`."""
         if "values" not in self._nlp_cache:
             self._nlp_cache["values"] = Mapped(self.stage, self.n_intervals, threads=2)
         Y = self.blocks(np.asarray(w, dtype=float).ravel())

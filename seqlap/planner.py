@@ -542,7 +542,7 @@ class Planner:
         made by ``solver`` (with QP back end ``qp``) in ``solve_time_s``, for a
         replan that began at ``t_start`` (``time.perf_counter()``):
         ``stats["total_time_s"]`` counts to the finished Solution (on Berlin its
-        evaluation of the whole lap takes about 20 ms)."""
+        evaluation of the whole lap takes 11-21 ms)."""
         sol = make_solution(
             self.nlp,
             params,

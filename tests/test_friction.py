@@ -25,6 +25,7 @@ from seqlap.friction import (
     load_scenario,
     patches_from_spec,
 )
+from seqlap.track import Track
 
 # ----------------------------------------------------------------------------- helpers
 
@@ -667,7 +668,6 @@ def test_berlin_fit_covers_the_drivable_width(shared_data):
 
 def test_eroded_fit_keeps_grip_off_the_edge_of_a_patch() -> None:
     from seqlap.friction import CirclePatch, FrictionBasis, FrictionMap, fit_wheel_friction
-    from seqlap.track import Track
     from seqlap.vehicle import load_vehicle
 
     track = Track.example(ds_m=3.0)
@@ -750,3 +750,18 @@ def test_a_fitter_refits_only_what_new_patches_change():
     plain, patched = fitter.fit(base), fitter.fit(base.patched((circle,)))
     moved = np.any(plain.coeffs != patched.coeffs, axis=(1, 2))
     assert 0 < moved.sum() < 10 and moved[20]
+
+
+@needs_shared
+def test_the_benchmark_scenarios_outside_shared_load_and_change_friction() -> None:
+    """``benchmarks/scenarios/*.json`` (``benchmarks/other_scenarios.py``) stay valid:
+    each names a shared track and an update that changes the map somewhere on it."""
+    folder = Path(__file__).resolve().parents[1] / "benchmarks" / "scenarios"
+    paths = sorted(folder.glob("*.json"))
+    assert len(paths) >= 10
+    for path in paths:
+        sc = load_scenario(path)
+        track = Track.from_csv(sc.track_path, ds_m=3.0)
+        x, y = np.asarray(track.x_m), np.asarray(track.y_m)
+        after = sc.friction.patched(tuple(sc.update))
+        assert np.any(after.mu(x, y) != sc.friction.mu(x, y)), path.name

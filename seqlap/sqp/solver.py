@@ -110,12 +110,14 @@ class SQPOptions:
         radius_warm: the first radius of a warm start (``lam_g0`` given: a replan from
             a plan).  Measured on 50 random Berlin updates replanned on the full lap
             one after the other: 283 iterations with 0.25 against 309 with 1.0, the
-            same 50 laps to the millisecond (the update that took 27 took 10, three
-            took 6-7 more); on Hockenheim after a 15 m circle of mu 0.6 at the
+            same 50 laps to the millisecond (the update that took 27 took 10, seven
+            took 1-4 more); on Hockenheim after a 15 m circle of mu 0.6 at the
             tightest corner (a circuit and an update outside the benchmark), 6
             iterations and the lap of a cold IPOPT solve, where the first step at
             radius 1 crossed into another line through that corner, 0.0145 s
-            slower.  0.5 and 0.1 were each worse on one of those cases.
+            slower; the Berlin oil-spot window 18 iterations instead of 78.  It
+            costs the oil spot on the full lap from IPOPT's plan 12 iterations (32,
+            the same lap).  0.5 and 0.1 were each worse on one of those cases.
         eta: smallest ratio of actual to predicted merit reduction that accepts a step.
         penalty_init: initial l1 penalty weight; it grows with the multipliers.
         penalty_max: cap of the l1 weights.  Where the rows can be met the weights
