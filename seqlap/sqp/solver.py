@@ -117,7 +117,9 @@ class SQPOptions:
             radius 1 crossed into another line through that corner, 0.0145 s
             slower; the Berlin oil-spot window 18 iterations instead of 78.  It
             costs the oil spot on the full lap from IPOPT's plan 12 iterations (32,
-            the same lap).  0.5 and 0.1 were each worse on one of those cases.
+            the same lap), the example's replan from its own plan 22 (33), and
+            Spielberg's wet apex 9 (18).  0.5 and 0.1 were each worse on one of
+            those cases; none was best everywhere (``docs/HISTORY.md``, stop 22).
         eta: smallest ratio of actual to predicted merit reduction that accepts a step.
         penalty_init: initial l1 penalty weight; it grows with the multipliers.
         penalty_max: cap of the l1 weights.  Where the rows can be met the weights
