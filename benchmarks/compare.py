@@ -67,7 +67,7 @@ from seqlap.model import build_model
 from seqlap.sqp.solver import SQPOptions, SQPSolver
 from seqlap.track import Track
 from seqlap.vehicle import load_vehicle
-from seqlap.window import make_window, window_around
+from seqlap.window import changed_intervals, make_window, window_around
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
@@ -194,7 +194,7 @@ def replan_rows(
     owns = {name: s.solve(p0, initial_guess(prob.nlp, p0)) for name, s in prob.sqp.items()}
     # the window a planner places itself (Planner.replan(..., window="auto")); none
     # for a change all over the lap
-    span = window_around(np.any(p1 != p0, axis=1), prob.nlp.ds_m)
+    span = window_around(changed_intervals(p1, p0), prob.nlp.ds_m)
     if span is not None:
         win = make_window(prob.nlp, *span)
         lam_x = np.asarray(first.lam_x).reshape(prob.nlp.n_intervals, prob.nlp.n_blk)

@@ -317,8 +317,9 @@ class CollocationNLP:
         return sym
 
     def functions(self) -> dict[str, ca.Function]:
-        """Numerical functions of the whole NLP: ``f(w, p)``, ``g(w, p)``, ``dt(w, p)``,
-        and ``all(w, p) -> (f, g, dt)`` (one pass over the stages for all three)."""
+        """Numerical functions of the whole NLP: ``f(w, p)``, ``g(w, p)``, ``dt(w, p)``
+        (the MX form of :meth:`symbolic`; :meth:`evaluate` and :meth:`stage_values`
+        give the same numbers faster)."""
         if "fun" not in self._nlp_cache:
             s = self.symbolic()
             x, p = s["x"], s["p"]
@@ -326,7 +327,6 @@ class CollocationNLP:
                 "f": ca.Function("f", [x, p], [s["f"]]),
                 "g": ca.Function("g", [x, p], [s["g"]]),
                 "dt": ca.Function("dt", [x, p], [s["dt"]]),
-                "all": ca.Function("all", [x, p], [s["f"], s["g"], s["dt"]]),
             }
         return self._nlp_cache["fun"]
 

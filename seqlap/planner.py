@@ -409,9 +409,11 @@ class Planner:
         """(N,) mask of the intervals whose friction parameters in ``params`` (N, n_p)
         differ from those the current plan was made with; None when those are not
         known (an adopted plan)."""
+        from seqlap.window import changed_intervals
+
         if self._last_params is None:
             return None
-        return np.any(params != self._last_params, axis=1)
+        return changed_intervals(params, self._last_params)
 
     def _violated_outside(
         self, win, params, last: Solution, fit_time_s: float, t_start: float

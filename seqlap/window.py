@@ -181,6 +181,13 @@ class Window:
         return np.array(cols, dtype=int)
 
 
+def changed_intervals(params: np.ndarray, before: np.ndarray) -> np.ndarray:
+    """(N,) mask of the intervals whose stage parameters ``params`` (N, n_p) differ
+    from ``before`` (N, n_p): where a friction update changed the fitted friction
+    (what :func:`window_around` places a window around)."""
+    return np.any(np.asarray(params) != np.asarray(before), axis=1)
+
+
 def window_around(
     changed: np.ndarray,
     ds_m: float,
