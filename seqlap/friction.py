@@ -29,11 +29,14 @@ saying how many points are outside and where the first one is; give ``outside_mu
 use a fixed mu there instead, or ``reach_m=math.inf`` to always use the nearest cell.
 Circle and polygon patches define mu where they lie, also outside the base map.
 
-All friction values must be >= 0; mu = 0 (oil, ice) is allowed.
+All friction values must be >= 0; mu = 0 (oil, ice) is allowed.  Values above
+:data:`MU_MAX` are refused: they are no tyre-road friction coefficient (dry racing
+slicks reach about 2), most likely a percentage (95 for 0.95).
 """
 
 from __future__ import annotations
 
+import difflib
 import json
 import math
 import numbers
@@ -51,6 +54,7 @@ from scipy.spatial import cKDTree
 from seqlap.errors import InputError
 
 __all__ = [
+    "MU_MAX",
     "WHEELS",
     "CirclePatch",
     "FrictionBasis",
@@ -69,6 +73,12 @@ __all__ = [
 
 WHEELS = ("fl", "fr", "rl", "rr")
 
+#: Largest friction coefficient accepted anywhere (maps, constants, patches, and the
+#: mu a wheel sees after scale patches): dry racing slicks reach about 2.
+MU_MAX = 3.0
+_MU_RANGE = f"a finite number in [0, {MU_MAX:g}]"
+_MU_HINT = f"mu above {MU_MAX:g} is no tyre-road friction coefficient (a percentage? 95 means 0.95)"
+
 # A regular grid larger than this many cells is looked up with a KD-tree instead.
 _MAX_GRID_CELLS = 30_000_000
 # Relative ridge added to the normal equations of the fit (times trace / n_coeffs).
@@ -80,12 +90,15 @@ def _is_number(value: Any) -> bool:
 
 
 def _check_mu(value: Any, what: str) -> float:
-    """Return ``value`` as a float if it is a finite number >= 0, else raise InputError."""
+    """Return ``value`` as a float if it is a finite number in [0, MU_MAX], else raise
+    InputError."""
     if not _is_number(value) or not math.isfinite(value) or value < 0:
         raise InputError(
             f"{what} must be a finite number >= 0, got {value!r}; "
             "give a friction coefficient such as 1.0 (0 is allowed for oil or ice)"
         )
+    if value > MU_MAX:
+        raise InputError(f"{what} must be {_MU_RANGE}, got {value!r}: {_MU_HINT}")
     return float(value)
 
 
@@ -469,13 +482,22 @@ def _read_tpadata(path: Path, n_rows: int) -> np.ndarray:
         values = np.empty((0,))
     if values.ndim == 2 and values.shape[1] == 1:
         values = values[:, 0]
-    if values.shape != (len(data),) or not np.all(np.isfinite(values)) or np.any(values < 0):
+    if (
+        values.shape != (len(data),)
+        or not np.all(np.isfinite(values))
+        or np.any(values < 0)
+        or np.any(values > MU_MAX)
+    ):
         checked = []
         for key, value in data.items():
             mu = value[0] if isinstance(value, list) and len(value) == 1 else value
             if not _is_number(mu) or not math.isfinite(mu) or mu < 0:
                 raise InputError(
                     f"{path}: key {key!r}: expected [mu] with one finite mu >= 0, got {value!r}"
+                )
+            if mu > MU_MAX:
+                raise InputError(
+                    f"{path}: key {key!r}: mu = {mu!r} is above {MU_MAX:g}; {_MU_HINT}"
                 )
             checked.append(float(mu))
         values = np.array(checked)
@@ -596,6 +618,12 @@ class FrictionMap:
             raise InputError(
                 f"{path}: data row {row} (0-based) has mu = {data[row, 2]} < 0; mu must be >= 0"
             )
+        if np.any(data[:, 2] > MU_MAX):
+            row = int(np.flatnonzero(data[:, 2] > MU_MAX)[0])
+            raise InputError(
+                f"{path}: data row {row} (0-based) has mu = {data[row, 2]:g}, above "
+                f"{MU_MAX:g}; {_MU_HINT}"
+            )
         return cls.from_points(
             data[:, 0],
             data[:, 1],
@@ -623,7 +651,10 @@ class FrictionMap:
             paths = [spec["tpamap"], spec["tpadata"]]
             if not all(isinstance(p, str) and p for p in paths):
                 raise InputError(f"{source}: 'tpamap' and 'tpadata' must be file names, got {spec}")
-            return cls.from_tpa(Path(base_dir) / paths[0], Path(base_dir) / paths[1])
+            try:
+                return cls.from_tpa(Path(base_dir) / paths[0], Path(base_dir) / paths[1])
+            except InputError as exc:
+                raise InputError(f"{source}: {exc}") from None
         raise InputError(
             f'{source}: expected {{"constant": MU}} or {{"tpamap": "FILE.csv", '
             f'"tpadata": "FILE.json"}}, got {spec!r}'
@@ -706,9 +737,11 @@ def load_friction_files(
         path = paths[0]
         if not path.exists():
             try:
-                return FrictionMap.constant(float(str(path)))
+                value = float(str(path))
             except ValueError:
-                pass
+                value = None
+            if value is not None:  # a constant mu (its own error when out of range)
+                return FrictionMap.constant(value)
         if path.name.endswith("_tpamap.csv"):
             raise InputError(
                 f"{path}: a tpamap needs its tpadata; pass both files, e.g. "
@@ -741,7 +774,8 @@ class Scenario:
     Attributes:
         name: scenario name.
         track_path: the track CSV (resolved against the scenario file's folder).
-        vehicle: name of a built-in vehicle preset (e.g. ``devbot``).
+        vehicle: name of a built-in vehicle preset (e.g. ``devbot``), or the path
+            of a vehicle TOML file (resolved against the scenario file's folder).
         friction: the map before the update.
         update: the patches that arrive afterwards, in order.
         source: the scenario file.
@@ -804,6 +838,7 @@ def load_scenario(path: str | Path) -> Scenario:
             f"{path}: key 'track': {data['track']!r} not found (looked at {track_path}); "
             "paths are relative to the scenario file"
         )
+    vehicle = _scenario_vehicle(data["vehicle"], path)
     friction = FrictionMap.from_spec(
         data["friction"], path.parent, source=f"{path}: key 'friction'"
     )
@@ -811,11 +846,36 @@ def load_scenario(path: str | Path) -> Scenario:
     return Scenario(
         name=data.get("name", path.stem),
         track_path=track_path,
-        vehicle=data["vehicle"],
+        vehicle=vehicle,
         friction=friction,
         update=update,
         source=path,
     )
+
+
+def _scenario_vehicle(name: str, path: Path) -> str:
+    """A scenario's ``vehicle``: a preset name as it is, a TOML file (a name ending in
+    ``.toml`` or with a path separator) resolved against the scenario's folder like
+    its other paths; anything else is refused naming the file and key."""
+    from seqlap.vehicle import PRESETS
+
+    if name in PRESETS:
+        return name
+    if not (name.lower().endswith(".toml") or "/" in name or "\\" in name):
+        close = difflib.get_close_matches(name, PRESETS, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise InputError(
+            f"{path}: key 'vehicle': unknown vehicle preset {name!r}{hint}; use one of "
+            f"{', '.join(PRESETS)}, or the path of a vehicle .toml file (relative to the "
+            "scenario file)"
+        )
+    vehicle_path = (path.parent / name).resolve()
+    if not vehicle_path.is_file():
+        raise InputError(
+            f"{path}: key 'vehicle': {name!r} not found (looked at {vehicle_path}); "
+            "paths are relative to the scenario file"
+        )
+    return str(vehicle_path)
 
 
 # --------------------------------------------------------------------------- wheel fit
@@ -1038,6 +1098,23 @@ def fit_wheel_friction(
     return fitter.fit(friction_map)
 
 
+def _check_fitted_mu(
+    friction_map: FrictionMap, raw: np.ndarray, xy: tuple[np.ndarray, np.ndarray]
+) -> None:
+    """Raise InputError when a wheel sample ``raw`` (N, 4, M) at positions ``xy`` is
+    above MU_MAX (a map built from points, or scale patches that multiply mu past it)."""
+    if not raw.size or float(raw.max()) <= MU_MAX:
+        return
+    k, w, j = np.unravel_index(int(np.argmax(raw)), raw.shape)
+    patches = f" with {len(friction_map.patches)} patch(es)" if friction_map.patches else ""
+    raise InputError(
+        f"friction map {friction_map.source}{patches}: mu = {float(raw[k, w, j]):.3g} at "
+        f"x={float(xy[0][k, w, j]):.2f} m, y={float(xy[1][k, w, j]):.2f} m (wheel "
+        f"{WHEELS[w]} at grid point {k}) is above {MU_MAX:g}; {_MU_HINT}, or a scale "
+        "factor that multiplies mu past it"
+    )
+
+
 class _FitMemo(NamedTuple):
     """A fitter's last map, its raw samples (N, 4, M) and (N, 4, 1) at the reference
     line, and its fit: coefficients (N, 4, q) in centred form, and per grid point and
@@ -1169,6 +1246,8 @@ class WheelFrictionFitter:
             rows = slice(None)
             coeffs = np.empty((raw.shape[0], 4, basis.n_coeffs))
             sq_error, max_error = np.empty((2, raw.shape[0], 4))
+        _check_fitted_mu(friction_map, raw, self._sample_xy)
+        _check_fitted_mu(friction_map, raw_ref, self._ref_xy)
         if isinstance(rows, slice) or rows.size:
             samples = raw[rows]
             if basis.erode_m > 0.0:

@@ -13,6 +13,7 @@ from conftest import needs_shared
 
 from seqlap.errors import InputError
 from seqlap.friction import (
+    MU_MAX,
     WHEELS,
     CirclePatch,
     FrictionBasis,
@@ -26,6 +27,7 @@ from seqlap.friction import (
     patches_from_spec,
 )
 from seqlap.track import Track
+from seqlap.vehicle import load_vehicle, vehicle_to_toml
 
 # ----------------------------------------------------------------------------- helpers
 
@@ -765,3 +767,85 @@ def test_the_benchmark_scenarios_outside_shared_load_and_change_friction() -> No
         x, y = np.asarray(track.x_m), np.asarray(track.y_m)
         after = sc.friction.patched(tuple(sc.update))
         assert np.any(after.mu(x, y) != sc.friction.mu(x, y)), path.name
+
+
+# ------------------------------------------------- input sweep: mu range, scenario keys
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: FrictionMap.constant(50.0),
+        lambda: CirclePatch(0.0, 0.0, 5.0, 70.0),
+        lambda: PolygonPatch(((0.0, 0.0), (1.0, 0.0), (0.0, 1.0)), 3.5),
+        lambda: patches_from_spec([{"circle": [0, 0, 5], "mu": 95}], "scenario.json"),
+    ],
+)
+def test_mu_above_mu_max_is_refused(make) -> None:
+    # 70 or 95 is a percentage, not a friction coefficient: it used to plan (or not
+    # converge in IPOPT's 3000 iterations) without a word
+    with pytest.raises(InputError, match=r"above 3 is no tyre-road friction coefficient"):
+        make()
+    assert FrictionMap.constant(MU_MAX).constant_mu == MU_MAX  # the bound itself is allowed
+
+
+def test_mu_above_mu_max_in_files_names_the_row(tmp_path) -> None:
+    xy = grid_points(0.0, 0.0, 3, 3)
+    mu = np.full(len(xy), 0.9)
+    mu[4] = 95.0
+    with pytest.raises(InputError, match=r"t_tpadata\.json: key '4': mu = 95\.0 is above 3"):
+        FrictionMap.from_tpa(*write_tpa(tmp_path, xy, mu))
+    csv = tmp_path / "map.csv"
+    rows = [f"{x},{y},{m}" for (x, y), m in zip(xy, mu, strict=True)]
+    csv.write_text("# x_m,y_m,mu\n" + "\n".join(rows) + "\n")
+    with pytest.raises(InputError, match=r"map\.csv: data row 4 \(0-based\) has mu = 95"):
+        FrictionMap.from_csv(csv)
+
+
+def test_a_scale_past_mu_max_is_refused_by_the_fit() -> None:
+    track = straight_track()
+    vehicle = load_vehicle("devbot")
+    base = FrictionMap.constant(1.0)
+    fit_wheel_friction(track, vehicle, base.patched([ScalePatch(2.0)]))  # mu 2: fine
+    with pytest.raises(InputError, match=r"mu = 50 at x=.* is above 3.*scale factor"):
+        fit_wheel_friction(track, vehicle, base.patched([ScalePatch(50.0)]))
+
+
+def test_a_negative_number_for_friction_says_so_not_file_not_found() -> None:
+    # the constant's own error used to be swallowed: "-0.8: file not found"
+    with pytest.raises(InputError, match=r"constant friction mu must be .* >= 0, got -0\.8"):
+        load_friction_files(["-0.8"])
+    assert load_friction_files(["0.8"]).constant_mu == pytest.approx(0.8)
+
+
+def _scenario(folder: Path, **changes) -> Path:
+    (folder / "track.csv").write_text("# x_m,y_m,w_tr_right_m,w_tr_left_m\n0,0,5,5\n")
+    data = {"track": "track.csv", "vehicle": "devbot", "friction": {"constant": 1.0}}
+    data.update(changes)
+    path = folder / "case.json"
+    path.write_text(json.dumps(data))
+    return path
+
+
+def test_scenario_vehicle_is_checked_with_the_file_and_key(tmp_path) -> None:
+    with pytest.raises(InputError, match=r"case\.json: key 'vehicle': unknown vehicle preset "
+                       r"'devbt' \(did you mean 'devbot'\?\)"):  # fmt: skip
+        load_scenario(_scenario(tmp_path, vehicle="devbt"))
+    with pytest.raises(InputError, match=r"key 'vehicle': 'cars/mine\.toml' not found"):
+        load_scenario(_scenario(tmp_path, vehicle="cars/mine.toml"))
+
+
+def test_scenario_vehicle_file_is_relative_to_the_scenario(tmp_path, monkeypatch) -> None:
+    (tmp_path / "cars").mkdir()
+    (tmp_path / "cars" / "mine.toml").write_text(vehicle_to_toml(load_vehicle("devbot")))
+    path = _scenario(tmp_path, vehicle="cars/mine.toml")
+    monkeypatch.chdir(tmp_path / "cars")  # not where the scenario is
+    scenario = load_scenario(path)
+    assert Path(scenario.vehicle) == (tmp_path / "cars" / "mine.toml").resolve()
+    assert load_vehicle(scenario.vehicle).mass_kg == 1200.0
+
+
+def test_scenario_friction_files_missing_names_the_key(tmp_path) -> None:
+    spec = {"tpamap": "no_tpamap.csv", "tpadata": "no_tpadata.json"}
+    with pytest.raises(InputError, match=r"case\.json: key 'friction': .*no_tpamap\.csv"):
+        load_scenario(_scenario(tmp_path, friction=spec))
