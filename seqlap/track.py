@@ -61,6 +61,10 @@ _ADAPT_SIGMA_M = 4.0  # standard deviation (m) of the Gaussian pre-filter
 _ADAPT_RADIUS_M = 25.0  # pre-filter the points within this arc length (m) of tight places
 _GRAZE_M = 2.0  # a normal missing the boundary by at most this much (m) still measures it
 _EXAMPLE_SMOOTHING = 0.1  # the example is exact geometry: fit it closely (m^2)
+# a closing segment longer than this many median spacings, and than this many times the
+# longest other segment, means the file is open (cut short), not a closed circuit
+_OPEN_GAP_MEDIANS = 10.0
+_OPEN_GAP_LONGEST = 2.0
 _CSV_COLUMNS = "x_m,y_m,w_tr_right_m,w_tr_left_m"
 _COLUMN_NAMES = ("x_m", "y_m", "w_tr_right_m", "w_tr_left_m")
 
@@ -669,6 +673,18 @@ def _check_raw(
         raise InputError(
             f"{source}, {where(i + 1)}: repeats the point of {where(i)} "
             f"({points[i, 0]:g}, {points[i, 1]:g}); remove repeated consecutive points"
+        )
+    # the closing segment (last point back to the first) of a cut-short file would be a
+    # chord across the missing part of the circuit: a different, shorter track
+    gap = float(np.hypot(*(points[-1] - points[0])))
+    median = float(np.median(step))
+    if gap > _OPEN_GAP_MEDIANS * median and gap > _OPEN_GAP_LONGEST * float(step.max()):
+        raise InputError(
+            f"{source}: the last point ({where(keep - 1)}) is {gap:.1f} m from the first "
+            f"({where(0)}), {gap / median:.0f} times the median spacing of {median:.2f} m: "
+            f"the centre line looks open (cut short), and closing it would cut across the "
+            f"missing part; give the whole closed circuit, its last point next to the "
+            f"first (if the gap is a real straight, add points along it)"
         )
     return points, w_right, w_left
 

@@ -357,3 +357,18 @@ def test_nearest_s_finds_the_grid_point_closest_to_a_point(example: Track) -> No
     x, y = np.array([example.x_m[k], example.y_m[k]]) + 0.5 * example.normal_left[k]
     assert example.nearest_s(x, y) == example.s_m[k]
     assert example.nearest_s(example.x_m[0], example.y_m[0]) == example.s_m[0]
+
+
+def test_an_open_centre_line_is_refused_not_closed_by_a_chord() -> None:
+    # three quarters of a 40 m circle: closing it used to give a shorter track with a
+    # 57 m straight chord across the missing quarter, without a word
+    theta = np.linspace(0.0, 1.5 * np.pi, 190)
+    x, y = 40.0 * np.cos(theta), 40.0 * np.sin(theta)
+    width = np.full(theta.size, 4.0)
+    with pytest.raises(InputError, match=r"is 56\.\d m from the first .* looks open"):
+        Track.from_points(x, y, width, width, ds_m=5.0)
+    # the whole circle, and a square given by its four corners only (every side long)
+    full = np.linspace(0.0, 2.0 * np.pi, 250, endpoint=False)
+    Track.from_points(40 * np.cos(full), 40 * np.sin(full), *[np.full(250, 4.0)] * 2, ds_m=5.0)
+    corners = np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 100.0], [0.0, 100.0]])
+    Track.from_points(*corners.T, np.full(4, 5.0), np.full(4, 5.0), ds_m=5.0)
