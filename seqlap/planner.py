@@ -14,11 +14,14 @@ between threads; a Planner itself should be owned by one planning thread.
 
 from __future__ import annotations
 
+import dataclasses
+import difflib
 import logging
+import numbers
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -81,13 +84,81 @@ def _as_friction(friction: FrictionMap | float | None) -> FrictionMap:
         return FrictionMap.constant(1.0)
     if isinstance(friction, FrictionMap):
         return friction
-    if isinstance(friction, (int, float)) and not isinstance(friction, bool):
+    if isinstance(friction, numbers.Real) and not isinstance(friction, bool):
         if not np.isfinite(friction) or friction < 0:
             raise InputError(f"friction coefficient mu = {friction} is invalid: give a value >= 0")
         return FrictionMap.constant(float(friction))
     raise InputError(
         f"friction: expected a FrictionMap or a constant mu, got {type(friction).__name__}"
     )
+
+
+def _check_solver_options(solver: str, options: Any) -> dict[str, Any]:
+    """``solver_options`` as a dict, checked before anything is built: SQP options
+    must be fields of :class:`seqlap.sqp.solver.SQPOptions`, IPOPT options are tried
+    on a one-variable problem (IPOPT refuses unknown names and wrong types)."""
+    if options is None:
+        return {}
+    if not isinstance(options, Mapping):
+        raise InputError(
+            f"solver_options: expected a dict of option names and values, got "
+            f"{type(options).__name__}"
+        )
+    options = dict(options)
+    if solver == "sqp":
+        from seqlap.sqp.solver import SQPOptions
+
+        names = [f.name for f in dataclasses.fields(SQPOptions)]
+        for key in options:
+            if key == "qp":
+                raise InputError(
+                    f"solver_options: give the QP back end as Planner(..., qp={options[key]!r}), "
+                    "not in solver_options"
+                )
+            if key not in names:
+                close = difflib.get_close_matches(str(key), names, n=1)
+                hint = f" (did you mean {close[0]!r}?)" if close else ""
+                raise InputError(
+                    f"solver_options: unknown SQP option {key!r}{hint}; the options are the "
+                    "fields of seqlap.sqp.solver.SQPOptions"
+                )
+        return options
+    import casadi as ca
+
+    x = ca.MX.sym("x")
+    try:
+        ca.nlpsol(
+            "seqlap_option_check", "ipopt", {"x": x, "f": x**2},
+            {"ipopt": options, "print_time": False},
+        )  # fmt: skip
+    except RuntimeError as exc:
+        lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+        why = lines[-1].split(": ", 1)[-1] if lines else str(exc)
+        raise InputError(
+            f"solver_options for IPOPT: {why}; see IPOPT's option list "
+            "(https://coin-or.github.io/Ipopt/OPTIONS.html)"
+        ) from None
+    return options
+
+
+def _window_argument(window: Any) -> tuple[float, float] | str | None:
+    """``replan``'s ``window``: None, ``"auto"`` or ``(s_start_m, length_m)`` as floats."""
+    if window is None:
+        return None
+    if isinstance(window, str):
+        if window != "auto":
+            raise InputError(f"window={window!r}: give (s_start_m, length_m) or 'auto'")
+        return window
+    try:
+        values = [v for v in window if isinstance(v, numbers.Real) and not isinstance(v, bool)]
+        ok = len(values) == len(window) == 2
+    except TypeError:  # not a sequence
+        ok = False
+    if not ok:
+        raise InputError(
+            f"window={window!r}: give (s_start_m, length_m), two numbers in metres, or 'auto'"
+        )
+    return float(values[0]), float(values[1])
 
 
 class Planner:
@@ -136,6 +207,18 @@ class Planner:
             raise InputError(f"unknown solver {solver!r}: choose one of {', '.join(SOLVERS)}")
         if model not in MODELS:
             raise InputError(f"unknown model {model!r}: choose one of {', '.join(MODELS)}")
+        if solver == "sqp" and qp not in QP_BACKENDS:
+            raise InputError(f"unknown QP back end {qp!r}: choose one of {', '.join(QP_BACKENDS)}")
+        if basis is not None and not isinstance(basis, FrictionBasis):
+            raise InputError(
+                f"basis: expected a FrictionBasis (e.g. FrictionBasis(kind='linear')), got "
+                f"{type(basis).__name__}"
+            )
+        if ds is not None:
+            if not isinstance(ds, numbers.Real) or isinstance(ds, bool):
+                raise InputError(f"ds = {ds!r}: give the grid step as a number of metres")
+            ds = float(ds)
+        solver_options = _check_solver_options(solver, solver_options)
         t0 = time.perf_counter()
         self.vehicle = vehicle if isinstance(vehicle, Vehicle) else load_vehicle(vehicle)
         if isinstance(track, Track):
@@ -271,19 +354,26 @@ class Planner:
                 new_map = self.friction.patched(tuple(friction))
             else:
                 new_map = _as_friction(friction)
-            if isinstance(window, str) and window != "auto":
-                raise InputError(f"window={window!r}: give (s_start_m, length_m) or 'auto'")
+            window = _window_argument(window)
+            if window is not None and (self._last is None or cold):
+                # refused before the fit: a refused call leaves the planner as it was
+                raise InputError(
+                    "a windowed replan starts from the current plan: call solve() first, "
+                    "and do not combine window with cold"
+                )
+            win = None
+            if isinstance(window, tuple):
+                from seqlap.window import make_window
+
+                win = make_window(self.nlp, *window)  # its InputError, before the fit
             params, fit_time = self._fit(new_map)
             if window is not None:
-                if self._last is None or cold:
-                    raise InputError(
-                        "a windowed replan starts from the current plan: call solve() first, "
-                        "and do not combine window with cold"
-                    )
                 if window == "auto":
                     sol = self._run_auto_window(params, fit_time_s=fit_time, t_start=t_start)
                 else:
-                    sol = self._run_window(params, window, fit_time_s=fit_time, t_start=t_start)
+                    sol = self._run_window(
+                        params, window, fit_time_s=fit_time, t_start=t_start, win=win
+                    )
                 self._accept(new_map, params, sol)
                 return sol
             if cold or self._last is None:
@@ -301,11 +391,12 @@ class Planner:
         params, self._fit_result = self.nlp.fit_friction(self.track, friction, self.basis)
         return params, time.perf_counter() - t0
 
-    def _window_solver(self, window: tuple[float, float]):
+    def _window_solver(self, window: tuple[float, float], win: Any = None):
         from seqlap.window import make_window
 
-        s_start, length = (float(v) for v in window)
-        win = make_window(self.nlp, s_start, length)
+        if win is None:
+            s_start, length = (float(v) for v in window)
+            win = make_window(self.nlp, s_start, length)
         key = (win.k0, win.m)
         if key in self._windows:
             self._windows.move_to_end(key)
@@ -327,13 +418,15 @@ class Planner:
 
         return IpoptSolver(nlp, self._options, compiled=compiled)
 
-    def _run_window(self, params, window, *, fit_time_s: float, t_start: float) -> Solution:
+    def _run_window(
+        self, params, window, *, fit_time_s: float, t_start: float, win: Any = None
+    ) -> Solution:
         """Solve one window from the last plan and stitch it into the lap."""
         last = self._last
         certain = self._certainly_infeasible(params, last.w, last.lam_g, fit_time_s, t_start)
         if certain is not None:
             return certain  # the stitched lap keeps the gripless points, wherever they are
-        win, solver = self._window_solver(window)
+        win, solver = self._window_solver(window, win)
         outside = self._violated_outside(win, params, last, fit_time_s, t_start)
         if outside is not None:
             return outside
