@@ -26,8 +26,53 @@ def write_summary(summary: dict[str, Any], target: str | None) -> None:
     text = json.dumps(summary, indent=2, sort_keys=False)
     if target == "-":
         sys.stdout.write(text + "\n")
-    else:
+        return
+    try:
         Path(target).write_text(text + "\n")
+    except OSError as exc:
+        raise InputError(f"--summary {target}: cannot write the summary ({exc})") from None
+
+
+def _check_outputs(args: argparse.Namespace) -> None:
+    """Refuse output options that could not be written, before any solve runs: a
+    folder that does not exist, an unknown file format, a spacing that is not > 0."""
+    out_ds = getattr(args, "out_ds", None)
+    if out_ds is not None and not (0.0 < out_ds < float("inf")):
+        raise InputError(f"--out-ds {out_ds}: the spacing must be a positive number of metres")
+    for option, target in (
+        ("--summary", args.summary),
+        ("--out", getattr(args, "out", None)),
+        ("--out-full", getattr(args, "out_full", None)),
+        ("--plot", getattr(args, "plot", None)),
+    ):
+        if target is None or (option == "--summary" and target == "-"):
+            continue
+        path = Path(target)
+        folder = path.parent
+        if not folder.is_dir():
+            raise InputError(
+                f"{option} {target}: the folder {str(folder)!r} does not exist; create it or "
+                "give another path"
+            )
+        if path.is_dir():
+            raise InputError(f"{option} {target}: is a folder; give a file name")
+    if getattr(args, "out_full", None) is not None:
+        suffix = Path(args.out_full).suffix.lower()
+        if suffix not in (".csv", ".npz"):
+            raise InputError(
+                f"--out-full {args.out_full}: unknown format {suffix or '(none)'!r}; name the "
+                "file .csv (comma separated) or .npz (NumPy archive)"
+            )
+    if getattr(args, "plot", None) is not None:
+        from matplotlib.figure import Figure
+
+        formats = Figure().canvas.get_supported_filetypes()
+        suffix = Path(args.plot).suffix.lower().lstrip(".")
+        if suffix and suffix not in formats:
+            raise InputError(
+                f"--plot {args.plot}: unknown image format {suffix!r}; use one of "
+                f"{', '.join(sorted(formats))} (e.g. FILE.png)"
+            )
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -178,10 +223,20 @@ def _cmd_replan(args: argparse.Namespace) -> int:
     window = _window_option(args.window)
     if window is not None and args.cold:
         raise InputError("--window and --cold exclude each other: a window starts from the plan")
+    _check_outputs(args)
     scenario = load_scenario(args.scenario)
     if args.vehicle is None:
         args.vehicle = scenario.vehicle
     planner = _make_planner(args, str(scenario.track_path), scenario.friction)
+    for warning in patches_off_track(planner.track, scenario.update):
+        print(f"seqlap replan: warning: {scenario.source}: {warning}", file=sys.stderr)
+    if isinstance(window, tuple):  # refused now rather than after the first plan
+        from seqlap.window import make_window
+
+        try:
+            make_window(planner.nlp, *window)
+        except InputError as exc:
+            raise InputError(f"--window {' '.join(args.window)}: {exc}") from None
     with _solver_output():
         first = planner.solve()
     if not args.quiet:
@@ -228,13 +283,49 @@ def _load_track(path: str | None, ds: float | None, vehicle: Any):
 
     if ds is not None and not ds > 0:
         raise InputError(f"--ds {ds}: the grid step must be a positive number of metres")
-    if ds is None and vehicle.discretisation is not None:
+    from_vehicle = ds is None and vehicle.discretisation is not None
+    if from_vehicle:
         ds = vehicle.discretisation.ds_m
     ds_m = 3.0 if ds is None else float(ds)
-    if path is None:
-        return Track.example(ds_m=ds_m)
-    smoothing = vehicle.discretisation.smoothing if vehicle.discretisation is not None else None
-    return Track.from_csv(path, ds_m=ds_m, smoothing=smoothing)
+    try:
+        if path is None:
+            return Track.example(ds_m=ds_m)
+        disc = vehicle.discretisation
+        smoothing = disc.smoothing if disc is not None else None
+        return Track.from_csv(path, ds_m=ds_m, smoothing=smoothing)
+    except InputError as exc:
+        if not from_vehicle:
+            raise
+        raise InputError(
+            f"{exc} (ds = {ds_m:g} m and the smoothing are the vehicle {vehicle.name!r}'s "
+            "[discretisation]; change them there or pass --ds)"
+        ) from None
+
+
+def patches_off_track(track: Any, patches: Sequence[Any]) -> list[str]:
+    """One message per circle or polygon patch that covers no grid point of ``track``
+    anywhere across its width: the planner sees friction there only, so such a patch
+    changes nothing (most likely its coordinates are off, or it is for another track)."""
+    import numpy as np
+
+    share = np.linspace(0.0, 1.0, 11)
+    n = -track.width_right_m[:, None] + (track.width_left_m + track.width_right_m)[:, None] * share
+    x = track.x_m[:, None] + track.normal_left[:, 0, None] * n
+    y = track.y_m[:, None] + track.normal_left[:, 1, None] * n
+    messages = []
+    for index, patch in enumerate(patches):
+        if patch.extent() is None:  # a scale changes every point
+            continue
+        if not np.any(np.isfinite(patch.apply(x, y, np.full(x.shape, np.nan)))):
+            x0, x1, y0, y1 = patch.extent()
+            messages.append(
+                f"update entry {index} ({type(patch).__name__} over x {x0:.1f}..{x1:.1f} m, "
+                f"y {y0:.1f}..{y1:.1f} m) covers no grid point of the track (ds = "
+                f"{track.ds_m:.2f} m) across its width, so it changes nothing; the track "
+                f"spans x {track.x_m.min():.1f}..{track.x_m.max():.1f} m, y "
+                f"{track.y_m.min():.1f}..{track.y_m.max():.1f} m"
+            )
+    return messages
 
 
 def _friction_argument(args: argparse.Namespace):
@@ -242,9 +333,14 @@ def _friction_argument(args: argparse.Namespace):
 
     if args.friction is not None:
         return load_friction_files(list(args.friction))
+    from seqlap.friction import MU_MAX
+
     mu = 1.0 if args.mu is None else args.mu
-    if not (mu >= 0.0 and mu < float("inf")):
-        raise InputError(f"--mu {mu}: the friction coefficient must be a finite number >= 0")
+    if not (0.0 <= mu <= MU_MAX):
+        raise InputError(
+            f"--mu {mu}: the friction coefficient must be a number in [0, {MU_MAX:g}] "
+            "(dry asphalt about 1; 0 for oil or ice)"
+        )
     return FrictionMap.constant(mu)
 
 
@@ -276,6 +372,10 @@ def _make_planner(args: argparse.Namespace, track_path: str | None, friction: An
     from seqlap.vehicle import load_vehicle
 
     vehicle = load_vehicle(args.vehicle)
+    try:
+        basis = FrictionBasis(erode_m=args.friction_erode)
+    except InputError as exc:
+        raise InputError(f"--friction-erode {args.friction_erode}: {exc}") from None
     track = _load_track(track_path, args.ds, vehicle)
     if args.solver == "sqp":
         options: dict[str, Any] = {"callback": _progress(args)}
@@ -301,7 +401,7 @@ def _make_planner(args: argparse.Namespace, track_path: str | None, friction: An
         tyres=args.tyres,
         solver_options=options,
         tyre_friction=args.tyre_friction,
-        basis=FrictionBasis(erode_m=args.friction_erode),
+        basis=basis,
         fallback=not args.no_fallback,
     )
 
@@ -342,6 +442,7 @@ def _solver_output() -> Iterator[None]:
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:
+    _check_outputs(args)
     friction = _friction_argument(args)
     planner = _make_planner(args, args.track, friction)
     with _solver_output():
@@ -378,7 +479,7 @@ def _write_outputs(args: argparse.Namespace, planner: Any, sol: Any, before: Any
                     before[0], sol, planner.track, args.plot,
                     friction_before=before[1], friction_after=planner.friction,
                 )  # fmt: skip
-        except OSError as exc:
+        except (OSError, ValueError) as exc:
             raise InputError(f"--plot {args.plot}: cannot write the figure ({exc})") from None
 
 
@@ -406,6 +507,7 @@ def _add_track_parser(sub: Any) -> None:
 def _cmd_track(args: argparse.Namespace) -> int:
     from seqlap.track import Track
 
+    _check_outputs(args)
     if args.friction is not None and args.plot is None:
         raise InputError("--friction is only used with --plot FILE.png; add --plot")
     if args.friction is not None and len(args.friction) > 2:

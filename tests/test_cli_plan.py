@@ -185,3 +185,62 @@ def test_no_grip_across_the_width_exits_1_with_the_reason(tmp_path, capsys) -> N
     assert out["status"] == "infeasible" and out["iterations"] == 0
     assert out["reason"].startswith("no friction across the whole width")
     assert "no friction across the whole width" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("option", "message"),
+    [
+        (["--summary", "no_such_folder/s.json"], "--summary no_such_folder/s.json: the folder"),
+        (["--out", "no_such_folder/t.csv"], "--out no_such_folder/t.csv: the folder"),
+        (["--plot", "plan.xyz"], "--plot plan.xyz: unknown image format 'xyz'"),
+        (["--out-full", "full.txt"], "--out-full full.txt: unknown format '.txt'"),
+        (["--out-ds", "0", "--out", "t.csv"], "--out-ds 0.0: the spacing must be"),
+        (["--mu", "95"], "--mu 95.0: the friction coefficient must be a number in [0, 3]"),
+    ],
+)
+def test_bad_output_options_are_refused_before_solving(
+    option, message, tmp_path, capsys, monkeypatch
+) -> None:
+    # an unwritable --summary was a FileNotFoundError traceback and --plot FILE.xyz a
+    # ValueError traceback, both after the whole solve; --out-ds 0 came after it too
+    monkeypatch.chdir(tmp_path)
+    assert main(["plan", *option]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err and "Traceback" not in err
+    assert not list(tmp_path.iterdir())  # nothing was planned or written
+
+
+def test_a_bad_window_length_is_refused_before_the_first_plan(tmp_path, capsys) -> None:
+    x, y, w_right, w_left = _example_points()
+    rows = np.column_stack([x, y, w_right, w_left])
+    np.savetxt(
+        tmp_path / "example.csv", rows, delimiter=",", header="x_m,y_m,w_tr_right_m,w_tr_left_m"
+    )
+    scenario = {
+        "track": "example.csv",
+        "vehicle": "devbot",
+        "friction": {"constant": 1.0},
+        "update": [{"circle": [5000.0, 5000.0, 10.0], "mu": 0.5}],  # far off the track
+    }
+    path = tmp_path / "scenario.json"
+    path.write_text(json.dumps(scenario))
+    assert main(["replan", str(path), "--ds", "20", "--window", "0", "-100"]) == 2
+    err = capsys.readouterr().err
+    assert "--window 0 -100: window length -100 m is under" in err
+    assert "initial plan" not in err  # no solve ran
+    # the patch that misses the track is pointed out
+    assert "update entry 0 (CirclePatch over x 4990.0..5010.0 m" in err
+    assert "covers no grid point of the track" in err
+
+
+def test_patches_off_track_names_only_the_patches_that_miss() -> None:
+    from seqlap.cli import patches_off_track
+    from seqlap.friction import CirclePatch, ScalePatch
+    from seqlap.track import Track
+
+    track = Track.example(ds_m=20.0)
+    on = CirclePatch(float(track.x_m[5]), float(track.y_m[5]), 3.0, 0.5)
+    off = CirclePatch(1e4, 1e4, 50.0, 0.5)
+    assert patches_off_track(track, [on, ScalePatch(0.9)]) == []
+    messages = patches_off_track(track, [on, off])
+    assert len(messages) == 1 and messages[0].startswith("update entry 1 (CirclePatch")
