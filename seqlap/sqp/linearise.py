@@ -98,6 +98,10 @@ class Linearisation:
         e, E: (N, nl), (N, nl, na): local step dl_k = e_k + E_k da_k.
         q_e: (N, na) the part of ``q`` (and ``q_exact``) linear in ``e``.
         lam_local: (N, nl) multipliers of the local rows (from stationarity).
+        grad_lag: (N, nb) gradient of the Lagrangian (objective with the
+            regularisation, rows with the multipliers linearised at) w.r.t. every
+            variable of each block: the stationarity residual, whose negative is the
+            multiplier of a variable's bound.
         n_negative: negative eigenvalues of the reduced blocks (``clip``), or -1 when
             ``augmented`` fell back to clipping.
         C: (N, na, na) coupling blocks P[k, k+1] of the augmented Hessian, or None.
@@ -119,7 +123,7 @@ class Linearisation:
     e: np.ndarray
     E: np.ndarray
     grad_dt: np.ndarray
-    J_full: np.ndarray
+    grad_lag: np.ndarray
     lam_local: np.ndarray
     n_negative: int
     timings: dict
@@ -247,6 +251,8 @@ class Linearizer:
         lam = np.zeros((n, ngs))
         lam[:, lr] = lam_local
         lam[:, orr] = lam_other
+        grad_lag = np.einsum("kgb,kg->kb", J, lam) + grad
+        grad_lag[:, : nlp.nx + nlp.nu] += np.roll(lam @ self.ev.j_next, 1, axis=0)
         Hf = self.ev.hessian(Y, P, lam)  # (N, nb, nb)
         t3 = time.perf_counter()
 
@@ -286,7 +292,7 @@ class Linearizer:
             e=e,
             E=E,
             grad_dt=gdt,
-            J_full=J,
+            grad_lag=grad_lag,
             lam_local=lam_local,
             n_negative=n_neg,
             C=C,

@@ -380,12 +380,8 @@ class SQPSolver:
         """Primal, dual and complementarity residuals at w (IPOPT-style scaling)."""
         nlp = self.nlp
         n, ngs = nlp.n_intervals, nlp.n_g_stage
-        nx, nu = nlp.nx, nlp.nu
         lam = self._stage_multipliers(lin.lam_local, lam_o)
-        r = np.einsum("kgb,kg->kb", lin.J_full, lam) + lin.grad_dt
-        r_next = lam @ self.lin.ev.j_next  # (N, nx+nu): derivative w.r.t. next X, U
-        r[:, : nx + nu] += np.roll(r_next, 1, axis=0)
-        r = r.ravel() + nlp.Q @ w
+        r = lin.grad_lag.ravel()
         # bound multipliers lam_x = -r, attributed to the bound their sign points to
         lbw, ubw = nlp.lbw, nlp.ubw
         lam_x = -r
