@@ -217,6 +217,13 @@ _VEHICLE_CROSS: tuple[_Cross, ...] = (
         "the wheelbase lf + lr must be > 0",
         "give the distances from the mass centre to the axles, e.g. lf = 1.5, lr = 1.4",
     ),
+    _Cross(
+        ("h_cog", "track_width_front", "track_width_rear"),
+        lambda h, tf, tr: h < min(tf, tr),
+        "the mass centre must be lower than the narrower track width (at h_cog = "
+        "track width / 2 the inner wheels already lift at 1 g of lateral acceleration)",
+        "give h_cog in metres above the ground, e.g. h_cog = 0.4",
+    ),
 )
 
 

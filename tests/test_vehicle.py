@@ -354,6 +354,12 @@ def test_wheelbase_must_be_positive(tmp_path, devbot_toml):
     assert v.wheelbase_m == pytest.approx(1.4)
 
 
+def test_mass_centre_above_the_track_width_is_refused(tmp_path, devbot_toml):
+    msg = _load_error(tmp_path, _set(devbot_toml, "vehicle", "h_cog", "40.0"))
+    assert "[vehicle] h_cog = 40.0" in msg and "lower than the narrower track width" in msg
+    assert vehicle_from_toml_str(_set(devbot_toml, "vehicle", "h_cog", "1.2")).h_cog_m == 1.2
+
+
 def test_discretisation(tmp_path, devbot_toml):
     text = devbot_toml + "\n[discretisation]\nds = 2.0\nsmoothing = 0.0\n"
     assert vehicle_from_toml_str(text).discretisation == Discretisation(2.0, 0.0)
