@@ -230,6 +230,14 @@ def _cmd_replan(args: argparse.Namespace) -> int:
     planner = _make_planner(args, str(scenario.track_path), scenario.friction)
     for warning in patches_off_track(planner.track, scenario.update):
         print(f"seqlap replan: warning: {scenario.source}: {warning}", file=sys.stderr)
+    # the update's map is fitted once now, so that an update the fit refuses (a scale
+    # that multiplies mu past its limit) is an error before the first plan, not after it
+    try:
+        planner.nlp.fit_friction(
+            planner.track, planner.friction.patched(tuple(scenario.update)), planner.basis
+        )
+    except InputError as exc:
+        raise InputError(f"{scenario.source}: its update: {exc}") from None
     if isinstance(window, tuple):  # refused now rather than after the first plan
         from seqlap.window import make_window
 

@@ -210,7 +210,8 @@ def test_bad_output_options_are_refused_before_solving(
     assert not list(tmp_path.iterdir())  # nothing was planned or written
 
 
-def test_a_bad_window_length_is_refused_before_the_first_plan(tmp_path, capsys) -> None:
+def _example_scenario(tmp_path: Path, mu: float, update: list[dict]) -> Path:
+    """A scenario on the built-in example track, written to ``tmp_path``: its path."""
     x, y, w_right, w_left = _example_points()
     rows = np.column_stack([x, y, w_right, w_left])
     np.savetxt(
@@ -219,11 +220,17 @@ def test_a_bad_window_length_is_refused_before_the_first_plan(tmp_path, capsys) 
     scenario = {
         "track": "example.csv",
         "vehicle": "devbot",
-        "friction": {"constant": 1.0},
-        "update": [{"circle": [5000.0, 5000.0, 10.0], "mu": 0.5}],  # far off the track
+        "friction": {"constant": mu},
+        "update": update,
     }
     path = tmp_path / "scenario.json"
     path.write_text(json.dumps(scenario))
+    return path
+
+
+def test_a_bad_window_length_is_refused_before_the_first_plan(tmp_path, capsys) -> None:
+    far_off = {"circle": [5000.0, 5000.0, 10.0], "mu": 0.5}
+    path = _example_scenario(tmp_path, 1.0, [far_off])
     assert main(["replan", str(path), "--ds", "20", "--window", "0", "-100"]) == 2
     err = capsys.readouterr().err
     assert "--window 0 -100: window length -100 m is under" in err
@@ -231,6 +238,15 @@ def test_a_bad_window_length_is_refused_before_the_first_plan(tmp_path, capsys) 
     # the patch that misses the track is pointed out
     assert "update entry 0 (CirclePatch over x 4990.0..5010.0 m" in err
     assert "covers no grid point of the track" in err
+
+
+def test_an_update_past_the_mu_limit_is_refused_before_the_first_plan(tmp_path, capsys) -> None:
+    # the fit refuses mu 1.2 * 3 = 3.6; it came after the whole first plan before
+    path = _example_scenario(tmp_path, 1.2, [{"scale": 3.0}])
+    assert main(["replan", str(path), "--ds", "20"]) == 2
+    err = capsys.readouterr().err
+    assert f"{path}: its update: " in err and "mu = 3.6" in err and "is above 3" in err
+    assert "initial plan" not in err  # no solve ran
 
 
 def test_patches_off_track_names_only_the_patches_that_miss() -> None:

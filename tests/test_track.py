@@ -275,6 +275,7 @@ def test_too_tight_for_the_track_is_refused() -> None:
         (-3.0, "grid step ds must be a positive number"),
         (float("nan"), "grid step ds must be a positive number"),
         (100.0, r"ds=100 m is too large for a 488 m lap \(5 grid intervals, at least 20"),
+        (0.01, r"ds=0.01 m is too small for a 488 m lap \(48[0-9]{3} grid intervals, at most"),
     ],
 )
 def test_bad_ds(tmp_path: Path, ds: float, pattern: str) -> None:
