@@ -1,14 +1,15 @@
 """SQP-only cold solves of the shared tracks with default settings (no IPOPT).
 
-    python benchmarks/cold_sqp.py [TRACK ...]      # all 23 when none are given
+    python benchmarks/cold_sqp.py [--ds M] [TRACK ...]   # all 23 when none are given
 
-devbot, double track, mu = 1, ds 3 m, the default QP back end, from the default
+devbot, double track, mu = 1, ds 3 m (or M), the default QP back end, from the default
 initial guess: one line per track with the status, iterations, lap time (s) and
 solve wall time (s, build excluded).  The quick way to see what a change to the SQP
 does to every cold solve (``benchmarks/all_tracks.py`` also runs IPOPT, hours on
 all 23).  Needs ``../shared/data``.
 """
 
+import argparse
 import sys
 import time
 from pathlib import Path
@@ -26,7 +27,11 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "tracks"
 
 
 def main(argv: list[str]) -> int:
-    names = argv or sorted(p.stem for p in DATA.glob("*.csv"))
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ds", type=float, default=3.0, help="grid step in metres (default 3)")
+    parser.add_argument("tracks", nargs="*", help="track names (default: all shared tracks)")
+    args = parser.parse_args(argv)
+    names = args.tracks or sorted(p.stem for p in DATA.glob("*.csv"))
     if not names:
         print(f"cold_sqp: no tracks at {DATA}", file=sys.stderr)
         return 2
@@ -36,7 +41,7 @@ def main(argv: list[str]) -> int:
         if not path.is_file():
             print(f"cold_sqp: no track {path}", file=sys.stderr)
             return 2
-        track = Track.from_csv(path, ds_m=3.0)
+        track = Track.from_csv(path, ds_m=args.ds)
         nlp = build_nlp(track, build_model(vehicle, "double_track"))
         params = nlp.fit_friction(track, FrictionMap.constant(1.0))[0]
         w0 = initial_guess(nlp, params)
