@@ -192,7 +192,8 @@ def _add_replan_parser(sub: Any) -> None:
         "--window",
         nargs="+",
         metavar="S LENGTH | auto",
-        help="replan only the stretch from S over LENGTH metres, entry and exit pinned; "
+        help="replan only the stretch from S over LENGTH metres, entry and exit pinned "
+        "(S is taken around the lap: -100 starts 100 m before the line); "
         "'auto': a stretch around where the friction changed, placed by the planner "
         "(the full lap where that does not converge)",
     )
