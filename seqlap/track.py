@@ -52,8 +52,8 @@ DEFAULT_SMOOTHING = 10.0
 _INTERP_STEP_M = 1.0  # step of the linear interpolation before the spline regression
 _MIN_GRID_INTERVALS = 20  # fewest grid intervals accepted for a lap
 # most grid intervals accepted for a lap: a guard against a mistyped ds (0.003 for 3).
-# Berlin at ds 0.5 m, 4,653 intervals, builds its planner in 5 s and 0.75 GB; the NLP
-# grows linearly with the intervals and the solve faster than that
+# Berlin at ds 0.5 m, 4,653 intervals, builds its planner in 5 s and 0.75 GB, and the
+# NLP grows with the intervals
 _MAX_GRID_INTERVALS = 10_000
 _MIN_RAW_POINTS = 4  # fewest distinct raw points of a closed centre line
 _SAME_POINT_TOL_M = 1e-6  # points closer than this are "the same point"
@@ -473,14 +473,15 @@ def _build_track(
         raise InputError(
             f"{source}: grid step ds={ds_m:g} m is too large for a {raw_length:.0f} m lap "
             f"({n_grid} grid intervals, at least {_MIN_GRID_INTERVALS} needed); use "
-            f"ds <= {raw_length / _MIN_GRID_INTERVALS:.2f} m"
+            f"ds <= {math.floor(100.0 * raw_length / _MIN_GRID_INTERVALS) / 100.0:.2f} m"
         )
     if n_grid > _MAX_GRID_INTERVALS:
         raise InputError(
             f"{source}: grid step ds={ds_m:g} m is too small for a {raw_length:.0f} m lap "
             f"({n_grid} grid intervals, at most {_MAX_GRID_INTERVALS} accepted, a guard "
             f"against a mistyped ds); use ds >= "
-            f"{raw_length / _MAX_GRID_INTERVALS:.2f} m (3 m is the default)"
+            f"{math.ceil(100.0 * raw_length / _MAX_GRID_INTERVALS) / 100.0:.2f} m (3 m is the "
+            "default)"
         )
     crossing = _first_self_intersection(points)
     if crossing is not None:

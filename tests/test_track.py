@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -281,6 +282,16 @@ def test_too_tight_for_the_track_is_refused() -> None:
 def test_bad_ds(tmp_path: Path, ds: float, pattern: str) -> None:
     with pytest.raises(InputError, match=pattern):
         Track.from_csv(_write(tmp_path, _stadium_rows()), ds_m=ds)
+
+
+@pytest.mark.parametrize("ds", [0.01, 200.0])
+def test_the_ds_a_refusal_suggests_is_accepted(ds: float) -> None:
+    # the suggested limit is rounded towards the accepted side (0.13 m, rounded to
+    # nearest, gave 10,001 intervals on the example and was refused in turn)
+    with pytest.raises(InputError, match=r"use ds [<>]= [0-9.]+ m") as exc:
+        Track.example(ds_m=ds)
+    suggested = float(re.search(r"use ds [<>]= ([0-9.]+) m", str(exc.value)).group(1))
+    assert 20 <= len(Track.example(ds_m=suggested).s_m) <= 10_000
 
 
 def test_bad_smoothing_and_arrays() -> None:
