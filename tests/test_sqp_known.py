@@ -22,6 +22,7 @@ from dataclasses import replace
 import casadi as ca
 import numpy as np
 import pytest
+from conftest import needs_shared
 
 from reference.ipopt import IpoptSolver
 from seqlap.collocation import DEGREE
@@ -275,3 +276,22 @@ def test_the_local_step_is_damped_to_the_trust_region() -> None:
     ).solve()
     assert undamped.status != "optimal" or undamped.iterations >= 2 * damped.iterations
     assert max(r.get("local_step", 0.0) for r in records) > 1.0
+
+
+@needs_shared
+def test_a_coarse_grid_is_planned_by_the_fallback_where_the_sqp_stalls(shared_data) -> None:
+    # README, Known limit 9: on rounded_rectangle at ds 12 m the SQP alone ends
+    # `infeasible` (a local verdict) while IPOPT solves it; the default planner must
+    # still return IPOPT's optimal plan and say which solver failed first
+    track = Track.from_csv(shared_data / "tracks" / "rounded_rectangle.csv", ds_m=12.0)
+    alone = Planner(track, "devbot", 1.0, fallback=False).solve()
+    planned = Planner(track, "devbot", 1.0).solve()
+    assert planned.status == "optimal"
+    if alone.status in ("optimal", "acceptable"):  # the limit fixed: no fallback needed
+        assert planned.solver == "sqp" and planned.summary()["fallback_from"] is None
+    else:
+        first = planned.summary()["fallback_from"]
+        assert planned.solver == "ipopt" and first["solver"] == "sqp"
+        assert first["status"] == alone.status and first["iterations"] == alone.iterations
+        ipopt = Planner(track, "devbot", 1.0, solver="ipopt").solve()
+        assert planned.lap_time_s == pytest.approx(ipopt.lap_time_s, abs=1e-6)
