@@ -99,21 +99,34 @@ def test_bad_choice_is_refused_by_the_parser(capsys) -> None:
     assert "tricycle" in capsys.readouterr().err
 
 
-def test_replan_scenario(tmp_path: Path) -> None:
+def _example_scenario(
+    tmp_path: Path, mu: float, update: list[dict], name: str | None = None
+) -> Path:
+    """A scenario on the built-in example track (constant ``mu``, then ``update``,
+    named ``name`` if given), written to ``tmp_path``: its path."""
     x, y, w_right, w_left = _example_points()
-    track = tmp_path / "example.csv"
     rows = np.column_stack([x, y, w_right, w_left])
-    np.savetxt(track, rows, delimiter=",", header="x_m,y_m,w_tr_right_m,w_tr_left_m")
-    k = len(x) // 3
+    np.savetxt(
+        tmp_path / "example.csv", rows, delimiter=",", header="x_m,y_m,w_tr_right_m,w_tr_left_m"
+    )
     scenario = {
-        "name": "example_wet_patch",
         "track": "example.csv",
         "vehicle": "devbot",
-        "friction": {"constant": 1.0},
-        "update": [{"circle": [float(x[k]), float(y[k]), 25.0], "mu": 0.6}],
+        "friction": {"constant": mu},
+        "update": update,
     }
+    if name is not None:
+        scenario["name"] = name
     path = tmp_path / "scenario.json"
     path.write_text(json.dumps(scenario))
+    return path
+
+
+def test_replan_scenario(tmp_path: Path) -> None:
+    x, y, _, _ = _example_points()
+    k = len(x) // 3
+    wet = {"circle": [float(x[k]), float(y[k]), 25.0], "mu": 0.6}
+    path = _example_scenario(tmp_path, 1.0, [wet], name="example_wet_patch")
     summary_path = tmp_path / "replan.json"
     rc = main(
         [
@@ -208,24 +221,6 @@ def test_bad_output_options_are_refused_before_solving(
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and message in err and "Traceback" not in err
     assert not list(tmp_path.iterdir())  # nothing was planned or written
-
-
-def _example_scenario(tmp_path: Path, mu: float, update: list[dict]) -> Path:
-    """A scenario on the built-in example track, written to ``tmp_path``: its path."""
-    x, y, w_right, w_left = _example_points()
-    rows = np.column_stack([x, y, w_right, w_left])
-    np.savetxt(
-        tmp_path / "example.csv", rows, delimiter=",", header="x_m,y_m,w_tr_right_m,w_tr_left_m"
-    )
-    scenario = {
-        "track": "example.csv",
-        "vehicle": "devbot",
-        "friction": {"constant": mu},
-        "update": update,
-    }
-    path = tmp_path / "scenario.json"
-    path.write_text(json.dumps(scenario))
-    return path
 
 
 def test_a_bad_window_length_is_refused_before_the_first_plan(tmp_path, capsys) -> None:
