@@ -119,8 +119,8 @@ _P = _Param
 
 _VEHICLE_PARAMS: tuple[_Param, ...] = (
     _P("mass", "mass_kg", "kg", "positive", "vehicle mass m", 1200.0),
-    _P("lf", "lf_m", "m", "nonnegative", "mass centre to front axle l_f", 1.5),
-    _P("lr", "lr_m", "m", "nonnegative", "mass centre to rear axle l_r", 1.4),
+    _P("lf", "lf_m", "m", "positive", "mass centre to front axle l_f", 1.5),
+    _P("lr", "lr_m", "m", "positive", "mass centre to rear axle l_r", 1.4),
     _P("track_width_front", "track_width_front_m", "m", "positive", "front track width", 1.6),
     _P("track_width_rear", "track_width_rear_m", "m", "positive", "rear track width", 1.5),
     _P("width", "width_m", "m", "positive", "vehicle width b", 2.0),
@@ -211,12 +211,6 @@ class _Cross:
 
 
 _VEHICLE_CROSS: tuple[_Cross, ...] = (
-    _Cross(
-        ("lf", "lr"),
-        lambda lf, lr: lf + lr > 0,
-        "the wheelbase lf + lr must be > 0",
-        "give the distances from the mass centre to the axles, e.g. lf = 1.5, lr = 1.4",
-    ),
     _Cross(
         ("h_cog", "track_width_front", "track_width_rear"),
         lambda h, tf, tr: h < min(tf, tr),

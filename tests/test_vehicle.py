@@ -295,8 +295,10 @@ def test_bad_name(tmp_path, devbot_toml):
 NONPHYSICAL = [
     ("vehicle", "mass", "0.0", "> 0"),
     ("vehicle", "mass", "-5.0", "> 0"),
-    ("vehicle", "lf", "-0.1", ">= 0"),
-    ("vehicle", "lr", "-0.1", ">= 0"),
+    ("vehicle", "lf", "-0.1", "> 0"),
+    ("vehicle", "lf", "0.0", "> 0"),
+    ("vehicle", "lr", "-0.1", "> 0"),
+    ("vehicle", "lr", "0.0", "> 0"),
     ("vehicle", "width", "0.0", "> 0"),
     ("vehicle", "track_width_front", "-1.6", "> 0"),
     ("vehicle", "track_width_rear", "0.0", "> 0"),
@@ -343,15 +345,6 @@ def test_nonphysical_values(tmp_path, devbot_toml, table, key, value, rule):
 def test_nan_inf_rejected(tmp_path, devbot_toml, table, key, value):
     msg = _load_error(tmp_path, _set(devbot_toml, table, key, value))
     assert f"[{table}] {key}" in msg and "NaN and infinity are not allowed" in msg
-
-
-def test_wheelbase_must_be_positive(tmp_path, devbot_toml):
-    text = _set(_set(devbot_toml, "vehicle", "lf", "0.0"), "vehicle", "lr", "0.0")
-    msg = _load_error(tmp_path, text)
-    assert "[vehicle] lf = 0.0" in msg and "[vehicle] lr = 0.0" in msg
-    assert "lf + lr must be > 0" in msg
-    v = vehicle_from_toml_str(_set(devbot_toml, "vehicle", "lf", "0.0"))
-    assert v.wheelbase_m == pytest.approx(1.4)
 
 
 def test_mass_centre_above_the_track_width_is_refused(tmp_path, devbot_toml):
