@@ -1,6 +1,9 @@
 """SQP-only cold solves of the shared tracks with default settings (no IPOPT).
 
-    python benchmarks/cold_sqp.py [--ds M] [TRACK ...]   # all 23 when none are given
+    python benchmarks/cold_sqp.py [--ds M] [--set KEY=VALUE ...] [TRACK ...]
+
+All 23 shared tracks when none are given; ``--set`` overrides an ``SQPOptions`` field
+(``--set penalty_init=100``; VALUE is read as JSON, else kept as a string).
 
 devbot, double track, mu = 1, ds 3 m (or M), the default QP back end, from the default
 initial guess: one line per track with the status, iterations, lap time (s) and
@@ -10,6 +13,8 @@ all 23).  Needs ``../shared/data``.
 """
 
 import argparse
+import dataclasses
+import json
 import sys
 import time
 from pathlib import Path
@@ -30,7 +35,28 @@ def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ds", type=float, default=3.0, help="grid step in metres (default 3)")
     parser.add_argument("tracks", nargs="*", help="track names (default: all shared tracks)")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override an SQPOptions field, e.g. --set penalty_init=100 (repeatable)",
+    )
     args = parser.parse_args(argv)
+    fields = {f.name for f in dataclasses.fields(SQPOptions)}
+    overrides: dict[str, object] = {"qp": DEFAULT_QP}
+    for item in args.set:
+        key, sep, text = item.partition("=")
+        if not sep or key not in fields:
+            print(
+                f"cold_sqp: --set {item!r}: give KEY=VALUE with an SQPOptions field",
+                file=sys.stderr,
+            )
+            return 2
+        try:
+            overrides[key] = json.loads(text)
+        except json.JSONDecodeError:
+            overrides[key] = text
     names = args.tracks or sorted(p.stem for p in DATA.glob("*.csv"))
     if not names:
         print(f"cold_sqp: no tracks at {DATA}", file=sys.stderr)
@@ -45,7 +71,7 @@ def main(argv: list[str]) -> int:
         nlp = build_nlp(track, build_model(vehicle, "double_track"))
         params = nlp.fit_friction(track, FrictionMap.constant(1.0))[0]
         w0 = initial_guess(nlp, params)
-        sqp = SQPSolver(nlp, SQPOptions(qp=DEFAULT_QP))
+        sqp = SQPSolver(nlp, SQPOptions(**overrides))
         t0 = time.perf_counter()
         res = sqp.solve(params, w0)
         t = time.perf_counter() - t0

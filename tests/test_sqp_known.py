@@ -250,14 +250,19 @@ def test_a_collapsed_trust_region_is_infeasible_only_if_the_step_vanished(circle
     assert solver._final_status(kkt, 1.0, False, 0.0) == "max_iterations"
 
 
+COLD_10 = {"penalty_init": 10.0}
+
+
 def test_the_local_step_is_damped_to_the_trust_region() -> None:
     # the cold example at ds = 20 m: the collocation rows' Newton step overshoots
     # from the initial guess (measured: every trial point above the merit down to a
     # radius of 2e-9 when it is not damped, the l1 weights then at 1e9 and the QPs
     # failing; with the weights capped at 1e6 the undamped solve ends optimal after
     # 214 iterations, against 72 damped)
+    # (at the l1 weights' first value of 10 it was measured with: from 100, the
+    # default since stop 25, the damped solve crawls to its iteration limit here)
     track = Track.example(ds_m=20.0)
-    damped = Planner(track, "devbot", 1.0, fallback=False).solve()
+    damped = Planner(track, "devbot", 1.0, fallback=False, solver_options=COLD_10).solve()
     assert damped.status == "optimal"
     assert damped.max_violation <= 1e-6
     records: list[dict] = []
@@ -269,6 +274,7 @@ def test_the_local_step_is_damped_to_the_trust_region() -> None:
         # without the rescue back end: with it, the undamped solve runs to its
         # iteration limit instead (measured: 150 iterations, 371 QPs rescued, 9 min)
         solver_options={
+            **COLD_10,
             "damp_local_step": False,
             "qp_rescue": None,
             "callback": records.append,

@@ -121,7 +121,23 @@ class SQPOptions:
             Spielberg's wet apex 9 (18).  0.5 and 0.1 were each worse on one of
             those cases; none was best everywhere (``docs/HISTORY.md``, stop 22).
         eta: smallest ratio of actual to predicted merit reduction that accepts a step.
-        penalty_init: initial l1 penalty weight; it grows with the multipliers.
+        penalty_init: initial l1 penalty weight of a cold solve (from a guess); it
+            grows with the multipliers and is halved while it exceeds four times
+            what they need, so it shapes the first iterations only: the larger it
+            is, the more those steps reduce the guess's violation before the
+            objective.  100 against 10, measured cold (``benchmarks/cold_sqp.py
+            --set penalty_init=...``): on 8 synthetic circuits (1.1-2.1 km) the SQP
+            ends on IPOPT's lap on all 8 (168 iterations), where with 10 it ended
+            on another optimum on 4 (+0.0665 s, +0.0067 s, +0.0044 s, -0.0064 s;
+            182 iterations); on the 23 shared tracks 643 iterations against 754
+            (Catalunya 21 against 176, Nuerburgring 14 against 90; Shanghai 67
+            against 38, SaoPaulo 36 against 15), ``handling_track`` +0.017 s from
+            IPOPT's lap against +0.071 s.  The path is sensitive to it: 30 and 300
+            took 826 and 832 iterations, and left ``handling_track`` at +0.055 s
+            and +0.071 s (``docs/HISTORY.md``, stop 25).
+        penalty_warm: the same for a warm start (``lam_g0`` given).  Its weights
+            follow the plan's multipliers from the first iteration (11-13 on the
+            Berlin replans); 10 is what every replan measurement was made with.
         penalty_max: cap of the l1 weights.  Where the rows can be met the weights
             stay far below it (measured: 11-13 on the Berlin replans, about 150 on
             the cold ds = 6 m example); they reach it where rows cannot be met.
@@ -214,7 +230,8 @@ class SQPOptions:
     radius_max: float = 10.0
     radius_min: float = 1e-9
     eta: float = 1e-4
-    penalty_init: float = 10.0
+    penalty_init: float = 100.0
+    penalty_warm: float = 10.0
     penalty_max: float = 1e6
     min_eig: float = 1e-6
     convexify: str = "augmented"
@@ -452,7 +469,8 @@ class SQPSolver:
         else:
             lam_o = np.zeros((n, lin_.n_o))
         radius = opt.radius_init if lam_g0 is None else opt.radius_warm
-        nu_rows = np.full(ngs, float(opt.penalty_init))  # l1 weight of each stage row
+        penalty = opt.penalty_init if lam_g0 is None else opt.penalty_warm
+        nu_rows = np.full(ngs, float(penalty))  # l1 weight of each stage row
         history: list[dict[str, Any]] = []
         timings = {"derivatives": 0.0, "condense": 0.0, "qp": 0.0, "merit": 0.0}
         qp_iter_total = 0
