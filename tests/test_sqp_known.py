@@ -163,10 +163,10 @@ def test_sqp_starts_from_an_infeasible_linearisation(circle, steady_laps) -> Non
     _assert_steady(circle, res.w, steady_laps)
 
 
-def test_a_warm_start_begins_with_the_warm_radius(circle) -> None:
+def test_a_warm_start_begins_with_the_warm_radius_and_l1_weight(circle) -> None:
     nlp, params = circle.nlp, circle._params
     w0 = initial_guess(nlp, params)
-    options = SQPOptions(radius_init=0.8, radius_warm=0.3)
+    options = SQPOptions(radius_init=0.8, radius_warm=0.3, penalty_init=80.0, penalty_warm=7.0)
     cold_log: list[dict] = []
     cold = SQPSolver(nlp, replace(options, callback=cold_log.append)).solve(params, w0)
     assert cold.status == "optimal"
@@ -176,6 +176,10 @@ def test_a_warm_start_begins_with_the_warm_radius(circle) -> None:
     assert warm.status == "optimal"
     assert cold_log[0]["radius"] == 0.8
     assert warm_log[0]["radius"] == 0.3
+    # the cold weight is halved at once (the multipliers at the guess need far less),
+    # the warm one is kept (it is above what the plan's multipliers need)
+    assert cold_log[0]["penalty"] == 40.0
+    assert warm_log[0]["penalty"] == 7.0
 
 
 def test_a_time_limit_ends_the_solve_as_an_iteration_limit_does(circle) -> None:
