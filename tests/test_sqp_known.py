@@ -290,10 +290,11 @@ def test_the_local_step_is_damped_to_the_trust_region() -> None:
 
 @needs_shared
 def test_a_coarse_grid_is_planned_by_the_fallback_where_the_sqp_stalls(shared_data) -> None:
-    # README, Known limit 9: on rounded_rectangle at ds 12 m the SQP alone ends
-    # `infeasible` (a local verdict) while IPOPT solves it; the default planner must
+    # README, Known limit 9: on handling_track at ds 12 m the SQP alone ends
+    # `infeasible` (a local verdict; rounded_rectangle did too until stop 25's first
+    # l1 weight made it `optimal`) while IPOPT solves it; the default planner must
     # still return IPOPT's optimal plan and say which solver failed first
-    track = Track.from_csv(shared_data / "tracks" / "rounded_rectangle.csv", ds_m=12.0)
+    track = Track.from_csv(shared_data / "tracks" / "handling_track.csv", ds_m=12.0)
     alone = Planner(track, "devbot", 1.0, fallback=False).solve()
     planned = Planner(track, "devbot", 1.0).solve()
     assert planned.status == "optimal"
