@@ -41,6 +41,7 @@ import scipy.sparse as sp
 
 from seqlap.errors import InputError
 from seqlap.friction import FrictionBasis, FrictionMap, WheelFriction, WheelFrictionFitter
+from seqlap.jit import jit_options
 from seqlap.mapped import Mapped
 from seqlap.model import STATES, WHEELS, VehicleModel
 
@@ -402,14 +403,7 @@ class CollocationNLP:
             raise RuntimeError("stage rows must be linear in X_k+1 and U_k+1")
         hess = ca.triu(hess_full[:nb, :nb])
         jac_sp, hess_sp = jac.sparsity(), hess.sparsity()
-        fopts = {}
-        if compiled:
-            fopts = {
-                "jit": True,
-                "compiler": "shell",
-                "jit_options": {"flags": ["-O1"], "verbose": False},
-                "jit_temp_suffix": True,
-            }
+        fopts = jit_options() if compiled else {}
         stage_d = ca.Function(
             "stage_derivs",
             [y, xn, un, ps],

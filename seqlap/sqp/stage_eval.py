@@ -27,16 +27,11 @@ import threading
 import casadi as ca
 import numpy as np
 
+from seqlap.jit import jit_options
 from seqlap.mapped import Mapped
 
 log = logging.getLogger(__name__)
 
-_JIT_OPTIONS = {
-    "jit": True,
-    "compiler": "shell",
-    "jit_options": {"flags": ["-O1"], "verbose": False},
-    "jit_temp_suffix": True,
-}
 # compiled stage functions by stage Function; the stage object is kept alive with them
 _COMPILED: dict[int, tuple[ca.Function, dict[str, ca.Function]]] = {}
 _LOCK = threading.Lock()
@@ -62,7 +57,7 @@ def _stage_level(stage: ca.Function, compiled: bool) -> tuple[dict[str, ca.Funct
         "jac": (np.asarray(jr), np.asarray(jc)),
         "hess": (np.asarray(hr), np.asarray(hc)),
     }
-    opts = _JIT_OPTIONS if compiled else {}
+    opts = jit_options() if compiled else {}
     fns = {
         "values": ca.Function("stage_values", [y, xn, un, p], [dt, g], opts),
         "jac": ca.Function("stage_jac", [y, xn, un, p], [dt, g, ca.gradient(dt, y), J.nz[:]], opts),
