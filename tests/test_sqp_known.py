@@ -17,7 +17,10 @@ finds only the second from a grid of cold starts, and no SQP lap may be slower.
 
 from __future__ import annotations
 
+import importlib.util
 from dataclasses import replace
+from pathlib import Path
+from types import SimpleNamespace
 
 import casadi as ca
 import numpy as np
@@ -30,7 +33,7 @@ from seqlap.friction import CirclePatch, FrictionMap
 from seqlap.guess import initial_guess
 from seqlap.planner import Planner
 from seqlap.sqp.backends import QPBackend, QPResult
-from seqlap.sqp.solver import SQPOptions, SQPSolver
+from seqlap.sqp.solver import ACCEPTABLE_STALL_ITER, SQPOptions, SQPSolver
 from seqlap.track import Track
 
 RADIUS_M, WIDTH_M = 40.0, 8.0
@@ -306,3 +309,48 @@ def test_a_coarse_grid_is_planned_by_the_fallback_where_the_sqp_stalls(shared_da
         assert first["status"] == alone.status and first["iterations"] == alone.iterations
         ipopt = Planner(track, "devbot", 1.0, solver="ipopt").solve()
         assert planned.lap_time_s == pytest.approx(ipopt.lap_time_s, abs=1e-6)
+
+
+def test_the_acceptable_stall_counts_iterations_without_progress() -> None:
+    # within the acceptable levels, the count restarts whenever the largest KKT
+    # error over its tolerance falls below ACCEPTABLE_PROGRESS of the last start's
+    fake = SimpleNamespace(options=SQPOptions())
+
+    def kkt(compl: float, primal: float = 1e-12, dual: float = 1e-12) -> dict[str, float]:
+        return {"primal": primal, "dual": dual, "compl": compl}
+
+    stall = SQPSolver._acceptable_stall
+    assert stall(fake, kkt(2e-4), 3, None) is None  # outside the acceptable levels
+    near = stall(fake, kkt(1.5e-6), 4, None)
+    assert near == (4, pytest.approx(1.5))
+    assert stall(fake, kkt(1.4e-6), 5, near) == near  # less than 10 % lower: no progress
+    assert stall(fake, kkt(1.3e-6), 6, near) == (6, pytest.approx(1.3))  # progress
+    assert stall(fake, kkt(1.4e-6, primal=2e-5), 7, near) is None  # left the levels
+
+
+def test_a_solve_stalled_within_the_acceptable_levels_ends_acceptable() -> None:
+    # generated circuit 8 of benchmarks/synthetic_circuits.py, cold: one interval's
+    # drive force sits 1e-7 above its bound with a Lagrangian gradient of -1.5e-6, a
+    # complementarity error just above tol_compl that no step reduces; the trust
+    # region used to shrink on ratios of rounding noise until it collapsed, and the
+    # solve ended acceptable after 63 iterations, 48 of them without progress
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "synthetic_circuits.py"
+    spec = importlib.util.spec_from_file_location("synthetic_circuits", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    track = Track.from_points(*module.circuit(8), ds_m=3.0, name="synthetic8")
+    records: list[dict] = []
+    sol = Planner(
+        track, "devbot", 1.0, fallback=False, solver_options={"callback": records.append}
+    ).solve()
+    assert sol.status in ("optimal", "acceptable")
+    assert sol.max_violation <= 1e-5
+    if sol.status == "acceptable":  # ended by the stall rule, not by a collapsed radius
+        opt = SQPOptions()
+        near = None
+        for r in records:
+            kkt = {"primal": r["inf_pr"], "dual": r["inf_du"], "compl": r["compl"]}
+            near = SQPSolver._acceptable_stall(SimpleNamespace(options=opt), kkt, r["iter"], near)
+        assert near is not None
+        assert sol.iterations - near[0] == ACCEPTABLE_STALL_ITER
+        assert sol.iterations < 40

@@ -70,6 +70,19 @@ PENALTY_BOOSTS = 3
 #: iterations, before it ended ``infeasible``.
 INFEASIBLE_STALL_ITER = 15
 INFEASIBLE_PROGRESS = 0.9
+#: Iterations in a row within the ``acceptable_*`` levels (but not the tolerances)
+#: in which the largest of the three KKT errors, each over its tolerance, falls by
+#: less than to ACCEPTABLE_PROGRESS of its value; the solve then ends
+#: ``acceptable`` (IPOPT's ``acceptable_iter``, 15, without the progress test, which
+#: keeps a slow but steady convergence going).  Measured on generated circuits 8 and
+#: 9 (``benchmarks/synthetic_circuits.py``): cold, the drive force of one interval
+#: sits 1e-7 above its lower bound with a Lagrangian gradient of -1.5e-6 and -1.0e-6,
+#: a complementarity error just above ``tol_compl`` that the steps no longer reduce;
+#: the trust region then shrank on ratios of rounding noise until it collapsed, and
+#: the solves ended ``acceptable`` after 63 and 53 iterations, 48 and 38 of them
+#: without progress.
+ACCEPTABLE_STALL_ITER = 15
+ACCEPTABLE_PROGRESS = 0.9
 #: Accepted steps in a row at the radius with a ratio between 0.25 and 0.5 (which
 #: leave the radius as it is) after which the radius is doubled all the same.
 #: Measured: on a torque-vectoring replan (Hockenheim, a 25 m circle of mu 0.6) the
@@ -486,6 +499,7 @@ class SQPSolver:
         qp_failed = False
         rejected = False  # a step was rejected by the merit since the last accepted one
         stall: tuple[int, float] | None = None  # (iteration, violation) at the l1 cap
+        near: tuple[int, float] | None = None  # (iteration, KKT error) at acceptable level
         stalled = False
         boosts, nu_floor = 0, 0.0  # l1 weight raised where the merit stalled infeasible
         local_step = 0.0  # max |e| of the condensed local step (not bounded by the radius)
@@ -506,6 +520,9 @@ class SQPSolver:
             ):
                 status = "optimal"
                 break
+            near = self._acceptable_stall(kkt, it, near)
+            if near is not None and it - near[0] >= ACCEPTABLE_STALL_ITER:
+                break  # ends acceptable (_final_status)
             if it == opt.max_iter or (
                 opt.max_time_s is not None and time.perf_counter() - t_start >= opt.max_time_s
             ):
@@ -824,6 +841,26 @@ class SQPSolver:
         if boosts < PENALTY_BOOSTS and kkt["primal"] > opt.acceptable_primal:
             return min(10.0 * float(nu_rows.max()), opt.penalty_max)
         return None
+
+    def _acceptable_stall(
+        self, kkt: dict[str, float], it: int, near: tuple[int, float] | None
+    ) -> tuple[int, float] | None:
+        """(iteration, error) since which the KKT errors are within the
+        ``acceptable_*`` levels without falling to ACCEPTABLE_PROGRESS of that
+        error, the largest of the three over its tolerance (None: not within)."""
+        opt = self.options
+        if not (
+            kkt["primal"] <= opt.acceptable_primal
+            and kkt["dual"] <= opt.acceptable_dual
+            and kkt["compl"] <= opt.acceptable_compl
+        ):
+            return None
+        err = max(
+            kkt["primal"] / opt.tol_primal, kkt["dual"] / opt.tol_dual, kkt["compl"] / opt.tol_compl
+        )
+        if near is None or err < ACCEPTABLE_PROGRESS * near[1]:
+            return (it, err)
+        return near
 
     def _final_status(
         self,
