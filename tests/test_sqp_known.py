@@ -32,6 +32,7 @@ from seqlap.collocation import DEGREE
 from seqlap.friction import CirclePatch, FrictionMap
 from seqlap.guess import initial_guess
 from seqlap.planner import Planner
+from seqlap.sqp import linearise
 from seqlap.sqp.backends import QPBackend, QPResult
 from seqlap.sqp.solver import ACCEPTABLE_STALL_ITER, SQPOptions, SQPSolver
 from seqlap.track import Track
@@ -328,29 +329,32 @@ def test_the_acceptable_stall_counts_iterations_without_progress() -> None:
     assert stall(fake, kkt(1.4e-6, primal=2e-5), 7, near) is None  # left the levels
 
 
-def test_a_solve_stalled_within_the_acceptable_levels_ends_acceptable() -> None:
-    # generated circuit 8 of benchmarks/synthetic_circuits.py, cold: one interval's
-    # drive force sits 1e-7 above its bound with a Lagrangian gradient of -1.5e-6, a
-    # complementarity error just above tol_compl that no step reduces; the trust
-    # region used to shrink on ratios of rounding noise until it collapsed, and the
-    # solve ended acceptable after 63 iterations, 48 of them without progress
+def test_a_solve_stalled_within_the_acceptable_levels_ends_acceptable(monkeypatch) -> None:
+    # generated circuit 8 of benchmarks/synthetic_circuits.py, cold.  With rows of
+    # multipliers down to 1e-7 in the augmentation (ACTIVE_LAM before stop 26), one
+    # interval's drive force sits 1e-7 above its bound with a Lagrangian gradient of
+    # -1.5e-6, a complementarity error just above tol_compl that no step reduces; the
+    # trust region shrank on ratios of rounding noise until it collapsed, and the
+    # solve ended acceptable after 63 iterations, 48 of them without progress.  The
+    # stall rule ends it 15 iterations after its last progress; with the default
+    # ACTIVE_LAM (1e-5) the solve reaches optimal.
     path = Path(__file__).resolve().parents[1] / "benchmarks" / "synthetic_circuits.py"
     spec = importlib.util.spec_from_file_location("synthetic_circuits", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     track = Track.from_points(*module.circuit(8), ds_m=3.0, name="synthetic8")
+    default = Planner(track, "devbot", 1.0, fallback=False).solve()
+    assert default.status == "optimal" and default.iterations < 30
+    monkeypatch.setattr(linearise, "ACTIVE_LAM", 1e-7)
     records: list[dict] = []
     sol = Planner(
         track, "devbot", 1.0, fallback=False, solver_options={"callback": records.append}
     ).solve()
-    assert sol.status in ("optimal", "acceptable")
-    assert sol.max_violation <= 1e-5
-    if sol.status == "acceptable":  # ended by the stall rule, not by a collapsed radius
-        opt = SQPOptions()
-        near = None
-        for r in records:
-            kkt = {"primal": r["inf_pr"], "dual": r["inf_du"], "compl": r["compl"]}
-            near = SQPSolver._acceptable_stall(SimpleNamespace(options=opt), kkt, r["iter"], near)
-        assert near is not None
-        assert sol.iterations - near[0] == ACCEPTABLE_STALL_ITER
-        assert sol.iterations < 40
+    assert sol.status == "acceptable" and sol.max_violation <= 1e-5
+    assert sol.lap_time_s == pytest.approx(default.lap_time_s, abs=1e-4)
+    fake, near = SimpleNamespace(options=SQPOptions()), None
+    for r in records:
+        kkt = {"primal": r["inf_pr"], "dual": r["inf_du"], "compl": r["compl"]}
+        near = SQPSolver._acceptable_stall(fake, kkt, r["iter"], near)
+    assert near is not None
+    assert sol.iterations - near[0] == ACCEPTABLE_STALL_ITER

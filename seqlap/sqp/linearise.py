@@ -53,8 +53,16 @@ from seqlap.sqp.stage_eval import StageEvaluator
 CONVEXIFICATIONS = ("augmented", "clip")
 #: An inequality row counts as active for the augmentation when |lam| and its distance
 #: to the bound (scaled units) are beyond / within these; a variable when it is within
-#: ACTIVE_BOUND of a bound.
-ACTIVE_LAM = 1e-7
+#: ACTIVE_BOUND of a bound.  ACTIVE_LAM was 1e-7: on generated circuit 8
+#: (``benchmarks/synthetic_circuits.py``) rows with multipliers of 1e-7 to 1e-5, held
+#: at their bounds by the augmentation (rho up to 1e4), kept one interval's drive
+#: force 1e-7 above its bound against a Lagrangian gradient of -1.5e-6, and the cold
+#: solve stalled at a complementarity error of 1.5e-6 (``acceptable`` after 30
+#: iterations); at 1e-5 it reaches ``optimal`` in 18.  Measured the same: the 23
+#: shared tracks cold (iterations and laps), generated circuits 0-7, 10 and 12-15,
+#: the three Berlin full-lap replans; circuit 9 ``acceptable`` in 25 against 52,
+#: circuit 11 ``optimal`` in 75 against 71.
+ACTIVE_LAM = 1e-5
 ACTIVE_GAP = 1e-3
 ACTIVE_BOUND = 1e-9
 #: (factor of ``rho``, diagonal shift) pairs tried in turn by ``augmented`` until the
