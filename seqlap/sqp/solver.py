@@ -71,16 +71,16 @@ PENALTY_BOOSTS = 3
 INFEASIBLE_STALL_ITER = 15
 INFEASIBLE_PROGRESS = 0.9
 #: Iterations in a row within the ``acceptable_*`` levels (but not the tolerances)
-#: in which the largest of the three KKT errors, each over its tolerance, falls by
-#: less than to ACCEPTABLE_PROGRESS of its value; the solve then ends
+#: in which the largest of the three KKT errors, each over its tolerance, stays above
+#: ACCEPTABLE_PROGRESS times its value at the start of the count; the solve then ends
 #: ``acceptable`` (IPOPT's ``acceptable_iter``, 15, without the progress test, which
 #: keeps a slow but steady convergence going).  Measured on generated circuits 8 and
-#: 9 (``benchmarks/synthetic_circuits.py``): cold, the drive force of one interval
-#: sits 1e-7 above its lower bound with a Lagrangian gradient of -1.5e-6 and -1.0e-6,
-#: a complementarity error just above ``tol_compl`` that the steps no longer reduce;
-#: the trust region then shrank on ratios of rounding noise until it collapsed, and
-#: the solves ended ``acceptable`` after 63 and 53 iterations, 48 and 38 of them
-#: without progress.
+#: 9 (``benchmarks/synthetic_circuits.py``), cold, with ACTIVE_LAM at its earlier
+#: 1e-7: one interval's drive force sits 1e-7 above its lower bound with a Lagrangian
+#: gradient of -1.5e-6 and -1.0e-6, a complementarity error just above ``tol_compl``
+#: that the steps no longer reduce; the trust region shrank on ratios of rounding
+#: noise until it collapsed, and the solves ended ``acceptable`` after 63 and 53
+#: iterations, 48 and 38 of them without progress; with the rule after 30 and 52.
 ACCEPTABLE_STALL_ITER = 15
 ACCEPTABLE_PROGRESS = 0.9
 #: Accepted steps in a row at the radius with a ratio between 0.25 and 0.5 (which
