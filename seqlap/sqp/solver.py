@@ -513,11 +513,7 @@ class SQPSolver:
                 self._last_rho = lin.rho
                 viol0 = self._violation(lin.g)  # (N, n_gs) at the iterate
                 local_step = float(np.max(np.abs(lin.e), initial=0.0))
-            if (
-                kkt["primal"] <= opt.tol_primal
-                and kkt["dual"] <= opt.tol_dual
-                and kkt["compl"] <= opt.tol_compl
-            ):
+            if _within(kkt, opt.tol_primal, opt.tol_dual, opt.tol_compl):
                 status = "optimal"
                 break
             near = self._acceptable_stall(kkt, it, near)
@@ -849,11 +845,7 @@ class SQPSolver:
         ``acceptable_*`` levels without falling to ACCEPTABLE_PROGRESS of that
         error, the largest of the three over its tolerance (None: not within)."""
         opt = self.options
-        if not (
-            kkt["primal"] <= opt.acceptable_primal
-            and kkt["dual"] <= opt.acceptable_dual
-            and kkt["compl"] <= opt.acceptable_compl
-        ):
+        if not _within(kkt, opt.acceptable_primal, opt.acceptable_dual, opt.acceptable_compl):
             return None
         err = max(
             kkt["primal"] / opt.tol_primal, kkt["dual"] / opt.tol_dual, kkt["compl"] / opt.tol_compl
@@ -890,11 +882,7 @@ class SQPSolver:
         the merit down to a radius of 2e-9).
         """
         opt = self.options
-        if (
-            kkt["primal"] <= opt.acceptable_primal
-            and kkt["dual"] <= opt.acceptable_dual
-            and kkt["compl"] <= opt.acceptable_compl
-        ):
+        if _within(kkt, opt.acceptable_primal, opt.acceptable_dual, opt.acceptable_compl):
             return "acceptable"
         if qp_failed:
             return "failed"
@@ -936,6 +924,11 @@ class SQPSolver:
         if self.options.callback is not None:
             self.options.callback(record)
         log.debug("sqp %s", record)
+
+
+def _within(kkt: dict[str, float], primal: float, dual: float, compl: float) -> bool:
+    """Whether the KKT errors ``kkt`` (primal, dual, compl) are within these levels."""
+    return kkt["primal"] <= primal and kkt["dual"] <= dual and kkt["compl"] <= compl
 
 
 def next_radius(
