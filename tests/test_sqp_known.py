@@ -329,6 +329,15 @@ def test_the_acceptable_stall_counts_iterations_without_progress() -> None:
     assert stall(fake, kkt(1.4e-6, primal=2e-5), 7, near) is None  # left the levels
 
 
+def _generated_circuit(seed: int) -> Track:
+    """Generated circuit ``seed`` of ``benchmarks/synthetic_circuits.py`` at ds 3 m."""
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "synthetic_circuits.py"
+    spec = importlib.util.spec_from_file_location("synthetic_circuits", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return Track.from_points(*module.circuit(seed), ds_m=3.0, name=f"synthetic{seed}")
+
+
 def test_a_solve_stalled_within_the_acceptable_levels_ends_acceptable(monkeypatch) -> None:
     # generated circuit 8 of benchmarks/synthetic_circuits.py, cold.  With rows of
     # multipliers down to 1e-7 in the augmentation (ACTIVE_LAM before stop 26), one
@@ -337,15 +346,20 @@ def test_a_solve_stalled_within_the_acceptable_levels_ends_acceptable(monkeypatc
     # trust region shrank on ratios of rounding noise until it collapsed, and the
     # solve ended acceptable after 63 iterations, 48 of them without progress.  The
     # stall rule ends it 15 iterations after its last progress; with the default
-    # ACTIVE_LAM (1e-5) the solve reaches optimal.
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "synthetic_circuits.py"
-    spec = importlib.util.spec_from_file_location("synthetic_circuits", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    track = Track.from_points(*module.circuit(8), ds_m=3.0, name="synthetic8")
+    # ACTIVE_LAM (1e-5) the solve reaches optimal.  (Since stop 27 the augmentation
+    # releases that drive force by itself, so the test restores the old rule.)
+    track = _generated_circuit(8)
     default = Planner(track, "devbot", 1.0, fallback=False).solve()
     assert default.status == "optimal" and default.iterations < 30
     monkeypatch.setattr(linearise, "ACTIVE_LAM", 1e-7)
+    # and every variable within ACTIVE_BOUND of a bound held there, as before stop
+    # 27 (a zero reduced gradient releases none)
+    augmented = linearise.Linearizer._augmented
+
+    def hold_all(self, *args):
+        return augmented(self, *args[:-1], np.zeros_like(args[-1]))
+
+    monkeypatch.setattr(linearise.Linearizer, "_augmented", hold_all)
     records: list[dict] = []
     sol = Planner(
         track, "devbot", 1.0, fallback=False, solver_options={"callback": records.append}
@@ -358,3 +372,15 @@ def test_a_solve_stalled_within_the_acceptable_levels_ends_acceptable(monkeypatc
         near = SQPSolver._acceptable_stall(fake, kkt, r["iter"], near)
     assert near is not None
     assert sol.iterations - near[0] == ACCEPTABLE_STALL_ITER
+
+
+def test_a_variable_that_would_leave_its_bound_is_not_held_by_the_augmentation() -> None:
+    # generated circuit 9, cold.  Near the end one interval's drive force sat 7e-10
+    # above its lower bound (within ACTIVE_BOUND) with a reduced Lagrangian gradient
+    # of -1.05e-6: the step was to release it, but the augmentation counted it as
+    # at its bound (rho on its diagonal) and held it, the complementarity error
+    # stuck just above tol_compl, and the solve ended acceptable after 25
+    # iterations.  Released, it reaches optimal.
+    sol = Planner(_generated_circuit(9), "devbot", 1.0, fallback=False).solve()
+    assert sol.status == "optimal" and sol.iterations < 25
+    assert sol.max_violation <= 1e-6

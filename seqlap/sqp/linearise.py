@@ -53,15 +53,24 @@ from seqlap.sqp.stage_eval import StageEvaluator
 CONVEXIFICATIONS = ("augmented", "clip")
 #: An inequality row counts as active for the augmentation when |lam| and its distance
 #: to the bound (scaled units) are beyond / within these; a variable when it is within
-#: ACTIVE_BOUND of a bound.  ACTIVE_LAM was 1e-7: on generated circuit 8
-#: (``benchmarks/synthetic_circuits.py``) rows with multipliers of 1e-7 to 1e-5, held
-#: at their bounds by the augmentation (rho up to 1e4), kept one interval's drive
-#: force 1e-7 above its bound against a Lagrangian gradient of -1.5e-6, and the cold
-#: solve stalled at a complementarity error of 1.5e-6 (``acceptable`` after 30
-#: iterations); at 1e-5 it reaches ``optimal`` in 18.  Measured the same: the 23
-#: shared tracks cold (iterations and laps), generated circuits 0-7, 10 and 12-15,
-#: the three Berlin full-lap replans; circuit 9 ``acceptable`` in 25 against 52,
-#: circuit 11 ``optimal`` in 75 against 71.
+#: ACTIVE_BOUND of a bound, unless it lies strictly inside the bound and the reduced
+#: Lagrangian gradient points off it (its bound multiplier would have the wrong sign:
+#: the step is to release it, and rho on its diagonal would hold it).  ACTIVE_LAM was
+#: 1e-7: on generated circuit 8 (``benchmarks/synthetic_circuits.py``) rows with
+#: multipliers of 1e-7 to 1e-5, held at their bounds by the augmentation (rho up to
+#: 1e4), kept one interval's drive force 1e-7 above its bound against a Lagrangian
+#: gradient of -1.5e-6, and the cold solve stalled at a complementarity error of
+#: 1.5e-6 (``acceptable`` after 30 iterations); at 1e-5 it reaches ``optimal`` in 18.
+#: Measured the same: the 23 shared tracks cold (iterations and laps), generated
+#: circuits 0-7, 10 and 12-15, the three Berlin full-lap replans; circuit 11
+#: ``optimal`` in 75 against 71.  The release of variables (stop 27): on circuit 9
+#: a drive force 7e-10 above its bound with a gradient of -1.05e-6 was held there
+#: the same way (``acceptable`` after 25 iterations); released, circuit 9 is
+#: ``optimal`` in 18 and circuits 0-15 take 377 iterations against 406, the same
+#: laps; the 23 shared tracks 644 against 643 (Budapest 27 against 23, Catalunya 26
+#: against 21, SaoPaulo 31 against 36, Sepang 23 against 26), the same laps; the
+#: Berlin replans the same.  Released whatever the distance (variables exactly at
+#: their bounds too) Catalunya took 160 (``docs/HISTORY.md``, stop 26).
 ACTIVE_LAM = 1e-5
 ACTIVE_GAP = 1e-3
 ACTIVE_BOUND = 1e-9
@@ -285,6 +294,7 @@ class Linearizer:
             Hcvx, C, q, rho_used, n_neg, aug = self._augmented(
                 Hred, q, J_o, g_o, lam_other, Y[:, av], nlp.lbw.reshape(n, nb)[:, av],
                 nlp.ubw.reshape(n, nb)[:, av],
+                grad_lag[:, av] + np.einsum("kl,kla->ka", grad_lag[:, lv], E),
             )  # fmt: skip
         else:
             Hcvx, n_neg = _clip_eigenvalues(Hred, self.min_eig)
@@ -319,12 +329,14 @@ class Linearizer:
             },
         )
 
-    def _augmented(self, H, q, J_o, g_o, lam, y, lb, ub):
+    def _augmented(self, H, q, J_o, g_o, lam, y, lb, ub, g_red):
         """Exact reduced Hessian plus rho * J_A'J_A of the active set (see the module).
 
         Active: all equality rows (continuity), inequality rows whose multiplier in
         ``lam`` (N, n_o) is nonzero and that are within ACTIVE_GAP of the bound its
-        sign points to, and the variables ``y`` (N, na) at a bound.  The rows of
+        sign points to, and the variables ``y`` (N, na) at a bound (``lb``, ``ub``
+        (N, na)), except those strictly inside it whose reduced Lagrangian
+        gradient ``g_red`` (N, na) points off it (see ACTIVE_BOUND).  The rows of
         interval k act on da_k (J_o) and da_k+1 (constant J_next), so J_A'J_A has
         the blocks (k, k), (k+1, k+1) and the coupling (k, k+1).  The term added to
         the model is 0.5*rho*|J_A d + r_A|^2 (r_A the residual at the active bound):
@@ -349,7 +361,9 @@ class Linearizer:
         # batched J'J products as matmul (einsum took 5x longer: 2.5 against 0.45 ms)
         JkT, JnT = Jk.transpose(0, 2, 1), Jn.transpose(0, 2, 1)
         S = JkT @ Jk + np.roll(JnT @ Jn, 1, axis=0)
-        at_b = (np.abs(y - lb) <= ACTIVE_BOUND) | (np.abs(ub - y) <= ACTIVE_BOUND)
+        at_lb = (np.abs(y - lb) <= ACTIVE_BOUND) & ~((y > lb) & (g_red < 0.0))
+        at_ub = (np.abs(ub - y) <= ACTIVE_BOUND) & ~((y < ub) & (g_red > 0.0))
+        at_b = at_lb | at_ub
         idx = np.nonzero(at_b)
         S[idx[0], idx[1], idx[1]] += 1.0
         Cs = JkT @ Jn
