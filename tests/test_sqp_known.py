@@ -34,7 +34,12 @@ from seqlap.guess import initial_guess
 from seqlap.planner import Planner
 from seqlap.sqp import linearise
 from seqlap.sqp.backends import QPBackend, QPResult
-from seqlap.sqp.solver import ACCEPTABLE_STALL_ITER, SQPOptions, SQPSolver
+from seqlap.sqp.solver import (
+    ACCEPTABLE_F_PROGRESS,
+    ACCEPTABLE_STALL_ITER,
+    SQPOptions,
+    SQPSolver,
+)
 from seqlap.track import Track
 
 RADIUS_M, WIDTH_M = 40.0, 8.0
@@ -314,19 +319,25 @@ def test_a_coarse_grid_is_planned_by_the_fallback_where_the_sqp_stalls(shared_da
 
 def test_the_acceptable_stall_counts_iterations_without_progress() -> None:
     # within the acceptable levels, the count restarts whenever the largest KKT
-    # error over its tolerance falls below ACCEPTABLE_PROGRESS of the last start's
+    # error over its tolerance falls below ACCEPTABLE_PROGRESS of the last start's,
+    # or the objective falls by more than ACCEPTABLE_F_PROGRESS (relative) below it
     fake = SimpleNamespace(options=SQPOptions())
 
     def kkt(compl: float, primal: float = 1e-12, dual: float = 1e-12) -> dict[str, float]:
         return {"primal": primal, "dual": dual, "compl": compl}
 
     stall = SQPSolver._acceptable_stall
-    assert stall(fake, kkt(2e-4), 3, None) is None  # outside the acceptable levels
-    near = stall(fake, kkt(1.5e-6), 4, None)
-    assert near == (4, pytest.approx(1.5))
-    assert stall(fake, kkt(1.4e-6), 5, near) == near  # less than 10 % lower: no progress
-    assert stall(fake, kkt(1.3e-6), 6, near) == (6, pytest.approx(1.3))  # progress
-    assert stall(fake, kkt(1.4e-6, primal=2e-5), 7, near) is None  # left the levels
+    f = 40.0
+    assert stall(fake, kkt(2e-4), f, 3, None) is None  # outside the acceptable levels
+    near = stall(fake, kkt(1.5e-6), f, 4, None)
+    assert near == (4, pytest.approx(1.5), f)
+    # less than 10 % lower, the objective down by rounding noise: no progress
+    assert stall(fake, kkt(1.4e-6), f - 1e-12, 5, near) == near
+    assert stall(fake, kkt(1.3e-6), f, 6, near) == (6, pytest.approx(1.3), f)  # progress
+    # the errors up, the objective still falling beyond the noise: progress
+    lower = f * (1.0 - 10 * ACCEPTABLE_F_PROGRESS)
+    assert stall(fake, kkt(3e-6), lower, 7, near) == (7, pytest.approx(3.0), lower)
+    assert stall(fake, kkt(1.4e-6, primal=2e-5), f, 8, near) is None  # left the levels
 
 
 def _generated_circuit(seed: int) -> Track:
@@ -369,7 +380,7 @@ def test_a_solve_stalled_within_the_acceptable_levels_ends_acceptable(monkeypatc
     fake, near = SimpleNamespace(options=SQPOptions()), None
     for r in records:
         kkt = {"primal": r["inf_pr"], "dual": r["inf_du"], "compl": r["compl"]}
-        near = SQPSolver._acceptable_stall(fake, kkt, r["iter"], near)
+        near = SQPSolver._acceptable_stall(fake, kkt, r["objective"], r["iter"], near)
     assert near is not None
     assert sol.iterations - near[0] == ACCEPTABLE_STALL_ITER
 

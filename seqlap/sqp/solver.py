@@ -72,17 +72,25 @@ INFEASIBLE_STALL_ITER = 15
 INFEASIBLE_PROGRESS = 0.9
 #: Iterations in a row within the ``acceptable_*`` levels (but not the tolerances)
 #: in which the largest of the three KKT errors, each over its tolerance, stays above
-#: ACCEPTABLE_PROGRESS times its value at the start of the count; the solve then ends
-#: ``acceptable`` (IPOPT's ``acceptable_iter``, 15, without the progress test, which
-#: keeps a slow but steady convergence going).  Measured on generated circuits 8 and
-#: 9 (``benchmarks/synthetic_circuits.py``), cold, with ACTIVE_LAM at its earlier
-#: 1e-7: one interval's drive force sits 1e-7 above its lower bound with a Lagrangian
-#: gradient of -1.5e-6 and -1.0e-6, a complementarity error just above ``tol_compl``
-#: that the steps no longer reduce; the trust region shrank on ratios of rounding
-#: noise until it collapsed, and the solves ended ``acceptable`` after 63 and 53
-#: iterations, 48 and 38 of them without progress; with the rule after 30 and 52.
+#: ACCEPTABLE_PROGRESS times its value at the start of the count and the objective
+#: does not fall by more than ACCEPTABLE_F_PROGRESS (relative) below its value
+#: there; the solve then ends ``acceptable`` (IPOPT's ``acceptable_iter``, 15,
+#: without the progress tests, which keep a slow but steady convergence going).
+#: Measured on generated circuits 8 and 9 (``benchmarks/synthetic_circuits.py``),
+#: cold, with ACTIVE_LAM at its earlier 1e-7: one interval's drive force sits 1e-7
+#: above its lower bound with a Lagrangian gradient of -1.5e-6 and -1.0e-6, a
+#: complementarity error just above ``tol_compl`` that the steps no longer reduce;
+#: the trust region shrank on ratios of rounding noise (predicted merit decreases
+#: of 1e-11 on a merit of 38.5) until it collapsed, and the solves ended
+#: ``acceptable`` after 63 and 53 iterations, 48 and 38 of them without progress;
+#: with the rule after 30 and 52.  The objective test (stop 27): on circuit 11's
+#: first window replan the KKT errors grew from 1e-5 to 3e-5 for 15 iterations
+#: while the objective fell by 2e-10 to 1.2e-9 (relative) per iteration, the steps
+#: and the radius growing; without the test the rule ended it ``acceptable`` after
+#: 17 iterations, where before the rule it had gone on to ``optimal`` in 61.
 ACCEPTABLE_STALL_ITER = 15
 ACCEPTABLE_PROGRESS = 0.9
+ACCEPTABLE_F_PROGRESS = 1e-10
 #: Accepted steps in a row at the radius with a ratio between 0.25 and 0.5 (which
 #: leave the radius as it is) after which the radius is doubled all the same.
 #: Measured: on a torque-vectoring replan (Hockenheim, a 25 m circle of mu 0.6) the
@@ -499,7 +507,8 @@ class SQPSolver:
         qp_failed = False
         rejected = False  # a step was rejected by the merit since the last accepted one
         stall: tuple[int, float] | None = None  # (iteration, violation) at the l1 cap
-        near: tuple[int, float] | None = None  # (iteration, KKT error) at acceptable level
+        near: tuple[int, float, float] | None = None  # (iteration, KKT error, f), see
+        # _acceptable_stall
         stalled = False
         boosts, nu_floor = 0, 0.0  # l1 weight raised where the merit stalled infeasible
         local_step = 0.0  # max |e| of the condensed local step (not bounded by the radius)
@@ -516,7 +525,7 @@ class SQPSolver:
             if _within(kkt, opt.tol_primal, opt.tol_dual, opt.tol_compl):
                 status = "optimal"
                 break
-            near = self._acceptable_stall(kkt, it, near)
+            near = self._acceptable_stall(kkt, lin.f, it, near)
             if near is not None and it - near[0] >= ACCEPTABLE_STALL_ITER:
                 break  # ends acceptable (_final_status)
             if it == opt.max_iter or (
@@ -839,19 +848,25 @@ class SQPSolver:
         return None
 
     def _acceptable_stall(
-        self, kkt: dict[str, float], it: int, near: tuple[int, float] | None
-    ) -> tuple[int, float] | None:
-        """(iteration, error) since which the KKT errors are within the
-        ``acceptable_*`` levels without falling to ACCEPTABLE_PROGRESS of that
-        error, the largest of the three over its tolerance (None: not within)."""
+        self, kkt: dict[str, float], f: float, it: int, near: tuple[int, float, float] | None
+    ) -> tuple[int, float, float] | None:
+        """(iteration, error, objective) since which the KKT errors are within the
+        ``acceptable_*`` levels without the error (the largest of the three over its
+        tolerance) falling to ACCEPTABLE_PROGRESS of its value then, or the
+        objective ``f`` by ACCEPTABLE_F_PROGRESS (relative) below it (None: not
+        within the levels)."""
         opt = self.options
         if not _within(kkt, opt.acceptable_primal, opt.acceptable_dual, opt.acceptable_compl):
             return None
         err = max(
             kkt["primal"] / opt.tol_primal, kkt["dual"] / opt.tol_dual, kkt["compl"] / opt.tol_compl
         )
-        if near is None or err < ACCEPTABLE_PROGRESS * near[1]:
-            return (it, err)
+        if (
+            near is None
+            or err < ACCEPTABLE_PROGRESS * near[1]
+            or f < near[2] - ACCEPTABLE_F_PROGRESS * max(1.0, abs(near[2]))
+        ):
+            return (it, err, f)
         return near
 
     def _final_status(
