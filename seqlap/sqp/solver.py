@@ -507,8 +507,7 @@ class SQPSolver:
         qp_failed = False
         rejected = False  # a step was rejected by the merit since the last accepted one
         stall: tuple[int, float] | None = None  # (iteration, violation) at the l1 cap
-        near: tuple[int, float, float] | None = None  # (iteration, KKT error, f), see
-        # _acceptable_stall
+        near: tuple[int, float, float] | None = None  # (iteration, error, f): _acceptable_stall
         stalled = False
         boosts, nu_floor = 0, 0.0  # l1 weight raised where the merit stalled infeasible
         local_step = 0.0  # max |e| of the condensed local step (not bounded by the radius)
