@@ -51,6 +51,26 @@ def test_window_replan_is_feasible_and_only_changes_the_window(planned) -> None:
     assert win.lap_time_s > first.lap_time_s  # less grip costs time
 
 
+def test_a_window_across_the_start_line_wraps_around_the_lap(planned) -> None:
+    # a wet patch just after the start line, the window from 150 m before the line
+    planner, first, _, _ = planned
+    track = planner.track
+    k = int(np.searchsorted(track.s_m, 40.0))
+    patch = [CirclePatch(float(track.x_m[k]), float(track.y_m[k]), 25.0, 0.6)]
+    _back_to(planner, first)
+    win = planner.replan(patch, window=(track.length_m - 150.0, 350.0))
+    assert win.status == "optimal" and win.max_violation <= 1e-6
+    info = win.stats["window"]
+    n = planner.nlp.n_intervals
+    k0 = round(info["s_start_m"] / planner.nlp.ds_m) % n
+    assert k0 > n // 2  # it starts before the line and ends after it
+    inside = (np.arange(n) - k0) % n < info["m"]
+    assert inside[0] and inside[-1] and not inside[n // 2]
+    assert np.allclose(win.n_m[~inside], first.n_m[~inside], atol=1e-9)
+    assert np.max(np.abs(win.n_m[inside] - first.n_m[inside])) > 1e-3
+    assert win.lap_time_s > first.lap_time_s
+
+
 def test_an_update_beyond_the_window_is_refused_not_stitched(planned) -> None:
     planner, first, patch, s_patch = planned
     _back_to(planner, first)
