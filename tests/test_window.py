@@ -32,6 +32,14 @@ def _back_to(planner: Planner, first) -> None:
     planner.friction = FrictionMap.constant(1.0)
 
 
+def _inside(planner: Planner, info: dict) -> tuple[int, np.ndarray]:
+    """First interval (mod N) and (N,) mask of the intervals a window replan's
+    ``stats["window"]`` covers."""
+    n = planner.nlp.n_intervals
+    k0 = round(info["s_start_m"] / planner.nlp.ds_m) % n
+    return k0, (np.arange(n) - k0) % n < info["m"]
+
+
 def test_window_replan_is_feasible_and_only_changes_the_window(planned) -> None:
     planner, first, patch, s_patch = planned
     _back_to(planner, first)
@@ -39,8 +47,7 @@ def test_window_replan_is_feasible_and_only_changes_the_window(planned) -> None:
     assert win.status == "optimal"
     assert win.max_violation <= 1e-6  # rows and bounds of the whole lap
     info = win.stats["window"]
-    k0 = round(info["s_start_m"] / planner.nlp.ds_m)
-    inside = (np.arange(planner.nlp.n_intervals) - k0) % planner.nlp.n_intervals < info["m"]
+    _, inside = _inside(planner, info)
     assert np.allclose(win.n_m[~inside], first.n_m[~inside], atol=1e-9)
     assert np.max(np.abs(win.n_m[inside] - first.n_m[inside])) > 1e-3  # it did replan
     # a full replan can do at least as well (the window is one of its candidates)
@@ -60,11 +67,9 @@ def test_a_window_across_the_start_line_wraps_around_the_lap(planned) -> None:
     _back_to(planner, first)
     win = planner.replan(patch, window=(track.length_m - 150.0, 350.0))
     assert win.status == "optimal" and win.max_violation <= 1e-6
-    info = win.stats["window"]
     n = planner.nlp.n_intervals
-    k0 = round(info["s_start_m"] / planner.nlp.ds_m) % n
+    k0, inside = _inside(planner, win.stats["window"])
     assert k0 > n // 2  # it starts before the line and ends after it
-    inside = (np.arange(n) - k0) % n < info["m"]
     assert inside[0] and inside[-1] and not inside[n // 2]
     assert np.allclose(win.n_m[~inside], first.n_m[~inside], atol=1e-9)
     assert np.max(np.abs(win.n_m[inside] - first.n_m[inside])) > 1e-3
