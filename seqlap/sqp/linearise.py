@@ -279,7 +279,7 @@ class Linearizer:
         HalE = Hal @ E
         Hred = Haa + HalE + HalE.transpose(0, 2, 1) + E.transpose(0, 2, 1) @ Hll @ E
         Hred = 0.5 * (Hred + Hred.transpose(0, 2, 1))
-        q = gdt[:, av] + np.einsum("kl,kla->ka", gdt[:, lv], E)
+        q = self._reduced(gdt, E)
         q_e = np.einsum("kal,kl->ka", Hal, e) + np.einsum(
             "kla,kl->ka", E, np.einsum("klm,km->kl", Hll, e)
         )
@@ -294,7 +294,7 @@ class Linearizer:
             Hcvx, C, q, rho_used, n_neg, aug = self._augmented(
                 Hred, q, J_o, g_o, lam_other, Y[:, av], nlp.lbw.reshape(n, nb)[:, av],
                 nlp.ubw.reshape(n, nb)[:, av],
-                grad_lag[:, av] + np.einsum("kl,kla->ka", grad_lag[:, lv], E),
+                self._reduced(grad_lag, E),
             )  # fmt: skip
         else:
             Hcvx, n_neg = _clip_eigenvalues(Hred, self.min_eig)
@@ -328,6 +328,11 @@ class Linearizer:
                 "condense": t4 - t3,
             },
         )
+
+    def _reduced(self, grad: np.ndarray, E: np.ndarray) -> np.ndarray:
+        """(N, na) gradient ``grad`` (N, nb) with respect to the a-variables once the
+        local ones follow them (d_l = e + E d_a, E (N, nl, na))."""
+        return grad[:, self.a_v] + np.einsum("kl,kla->ka", grad[:, self.loc_v], E)
 
     def _augmented(self, H, q, J_o, g_o, lam, y, lb, ub, g_red):
         """Exact reduced Hessian plus rho * J_A'J_A of the active set (see the module).
