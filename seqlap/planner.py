@@ -41,6 +41,16 @@ log = logging.getLogger(__name__)
 
 #: Statuses of a converged solve (a plan that later replans may warm-start from).
 CONVERGED = ("optimal", "acceptable")
+#: SQP statuses after which a warm full-lap replan is solved once more from the
+#: initial guess (see :class:`Planner`, ``fallback``).  Measured on generated circuit
+#: 19 (``benchmarks/synthetic_circuits.py``, its fourth update, a 25 m circle of
+#: mu 0.36 on the line): from the plan the SQP drove into a spin in the patch
+#: (slip angle 0.49 rad, speed down to 6.5 m/s) with one rear Kamm row 0.13 over
+#: its limit, a point of least violation, and ended ``infeasible`` after 67
+#: iterations (13.5 s); from the guess it is ``optimal`` in 37 (7 s), 0.14 s above
+#: a cold IPOPT solve.  ``max_iterations`` is not among them: it is also how a
+#: solve ends at the caller's ``max_time_s``, which a second solve would overrun.
+RETRY_COLD = ("infeasible", "failed")
 #: NLP solvers by name: the SQP of :mod:`seqlap.sqp` and the IPOPT reference.
 SOLVERS = ("sqp", "ipopt")
 #: QP back ends of the SQP by name.
@@ -184,7 +194,12 @@ class Planner:
             multipliers), built on first use.  The solution then says
             ``solver="ipopt"``, its ``solve_time_s`` counts both solvers, and
             ``stats["fallback_from"]`` holds the SQP's status, iterations and time.
-            Windowed replans have no fallback: their status is the SQP's.
+            Windowed replans have no fallback: their status is the SQP's.  Before
+            that, with or without ``fallback``, a warm full-lap replan that the SQP
+            ends ``infeasible`` or ``failed`` (``RETRY_COLD``) is solved once more
+            by the SQP from the initial guess; ``stats["warm_attempt"]`` then holds
+            the warm solve's status, iterations and time, and ``solve_time_s``
+            counts both.
     """
 
     def __init__(
@@ -579,17 +594,27 @@ class Planner:
             return certain
         if self.solver_name == "sqp":
             res = self._solver.solve(params, w0, lam)
+            solve_time_s = res.solve_time_s
+            warm = None
+            if lam is not None and res.status in RETRY_COLD:
+                # a warm start can lead the SQP astray: once more from the guess
+                warm = self._attempt(res)
+                log.warning(
+                    "warm SQP replan ended %s after %d iterations; solving again from the "
+                    "initial guess",
+                    res.status, res.iterations,
+                )  # fmt: skip
+                self._solver.forget_active_set()
+                res = self._solver.solve(params, initial_guess(self.nlp, params), None)
+                solve_time_s += res.solve_time_s
             lam_g = res.lam_g
             stats = _sqp_stats(res)
-            solve_time_s = res.solve_time_s
+            if warm is not None:
+                stats["warm_attempt"] = warm
             if self.fallback and res.status not in CONVERGED:
-                first = {
-                    "solver": "sqp",
-                    "qp": self.qp_name,
-                    "status": res.status,
-                    "iterations": res.iterations,
-                    "solve_time_s": res.solve_time_s,
-                }
+                first = self._attempt(res)
+                if warm is not None:
+                    first["warm_attempt"] = warm
                 log.warning(
                     "SQP ended %s after %d iterations; falling back to IPOPT from the same start",
                     res.status, res.iterations,
@@ -603,6 +628,16 @@ class Planner:
             solve_time_s = res.solve_time_s
         stats["fit_time_s"] = fit_time_s
         return self._solution(params, res.w, res, lam_g, stats, solver, qp, solve_time_s, t_start)
+
+    def _attempt(self, res: Any) -> dict[str, Any]:
+        """What an SQP solve that did not converge did (for ``stats``)."""
+        return {
+            "solver": "sqp",
+            "qp": self.qp_name,
+            "status": res.status,
+            "iterations": res.iterations,
+            "solve_time_s": res.solve_time_s,
+        }
 
     def _ipopt_run(self, ipopt, params, w0, lam) -> tuple[Any, np.ndarray, dict[str, Any]]:
         """IPOPT from ``w0``: warm (primal-dual) when the last plan has IPOPT's bound

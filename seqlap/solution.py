@@ -156,6 +156,7 @@ class Solution:
             "ay_max_mps2": _json_float(np.max(np.abs(self.ay_mps2))),
             "kamm_usage_max": _json_float(np.max(usage)) if usage.size else None,
             "fallback_from": self.stats.get("fallback_from"),
+            "warm_attempt": self.stats.get("warm_attempt"),
             "reason": self.stats.get("reason"),
         }
 

@@ -19,7 +19,15 @@ from seqlap.guess import initial_guess
 from seqlap.model import build_model
 from seqlap.sqp.active_set import ActiveSetQP
 from seqlap.sqp.backends import REFINE
-from seqlap.sqp.solver import STEADY_GROW, SQPOptions, SQPSolver, next_radius
+from seqlap.sqp.solver import (
+    INFEASIBLE_PROGRESS,
+    INFEASIBLE_STALL_ITER,
+    STEADY_GROW,
+    SQPOptions,
+    SQPSolver,
+    infeasible_crawl,
+    next_radius,
+)
 from seqlap.track import Track
 from seqlap.vehicle import load_vehicle
 
@@ -262,3 +270,29 @@ def test_the_radius_grows_after_steady_middling_steps_at_it():
     assert next_radius(0.01, 0.01, 0.9, False, 0, lo, hi) == (0.02, 0)
     assert next_radius(0.01, 0.01, -5.0, True, 2, lo, hi) == (0.02, 0)
     assert next_radius(8.0, 8.0, 0.9, False, 0, lo, hi) == (hi, 0)
+
+
+def test_a_violation_that_crawls_with_rows_left_elastic_is_reported():
+    tol = 1e-6
+
+    def run(violations, elastic):
+        """Iterations at which infeasible_crawl reports a crawl."""
+        stall, hits = None, []
+        for it, (v, e) in enumerate(zip(violations, elastic, strict=True)):
+            stall, crawled = infeasible_crawl(stall, it, v, e, tol)
+            if crawled:
+                hits.append(it)
+        return hits
+
+    n = 2 * INFEASIBLE_STALL_ITER + 2
+    slow = [0.134 * (1.0 - 0.002 * k) for k in range(n)]  # 0.2 % per iteration
+    # reported after INFEASIBLE_STALL_ITER iterations, then the count starts again
+    first = INFEASIBLE_STALL_ITER
+    assert run(slow, [1] * n) == [first, 2 * first + 1]
+    # a violation that keeps falling by more than 1 - INFEASIBLE_PROGRESS is progress
+    fast = [0.134 * (INFEASIBLE_PROGRESS - 0.01) ** k for k in range(n)]
+    assert run(fast, [1] * n) == []
+    # no elastic rows (the linearisation can be met), or a violation within the
+    # acceptable level, restart the count
+    assert run(slow, [1, 0] * (n // 2)) == []
+    assert run([tol / 2] * n, [1] * n) == []

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import time
 
@@ -121,7 +122,7 @@ def test_a_window_whose_pinned_exit_cannot_be_reached_is_infeasible(planned) -> 
         assert sol.max_violation > 1e-2
         assert planner.last is first
     # the SQP says so (by the stall rule: the violation at the l1 cap fell by less
-    # than 10 % in 15 iterations; 42 iterations, 1.3 s)
+    # than 10 % in 15 iterations; 38 iterations, 1.2 s)
     assert statuses == {"sqp": "infeasible", "ipopt": "infeasible"}
 
 
@@ -294,6 +295,41 @@ def test_sqp_failure_falls_back_to_ipopt_and_says_so() -> None:
     own = bare.solve()
     assert own.status == "max_iterations" and own.solver == "sqp"
     assert "fallback_from" not in own.stats and own.summary()["fallback_from"] is None
+
+
+@pytest.mark.parametrize("warm_status", ["infeasible", "max_iterations"])
+def test_a_warm_replan_that_ends_infeasible_is_solved_again_from_the_guess(
+    planned, monkeypatch, warm_status
+) -> None:
+    ipopt, first, patch, _ = planned
+    sqp = Planner(ipopt.track, "devbot", 1.0, fallback=False)
+    real = sqp._solver.solve
+    warm_starts = []
+
+    def led_astray(params, w0, lam_g0=None):
+        """The real solve; a warm one reported as ending ``warm_status`` (as on
+        generated circuit 19, where the plan led the SQP into a spin)."""
+        res = real(params, w0, lam_g0)
+        warm_starts.append(lam_g0 is not None)
+        return dataclasses.replace(res, status=warm_status) if lam_g0 is not None else res
+
+    monkeypatch.setattr(sqp._solver, "solve", led_astray)
+    _back_to(sqp, first)
+    sol = sqp.replan(patch)
+    if warm_status == "max_iterations":
+        # cut short (also how a solve ends at the caller's max_time_s): not repeated
+        assert warm_starts == [True]
+        assert sol.status == "max_iterations" and "warm_attempt" not in sol.stats
+        assert sol.summary()["warm_attempt"] is None and sqp.last is first
+        return
+    assert warm_starts == [True, False]  # the warm solve, then one from the guess
+    assert sol.status == "optimal" and sol.solver == "sqp" and sqp.last is sol
+    assert sol.max_violation <= 1e-6
+    warm = sol.stats["warm_attempt"]
+    assert warm["status"] == "infeasible" and warm["iterations"] > 0
+    assert sol.solve_time_s > warm["solve_time_s"] > 0.0  # both solves counted
+    assert sol.summary()["warm_attempt"] == warm
+    assert "fallback_from" not in sol.stats
 
 
 def test_a_planner_keeps_a_bounded_number_of_window_solvers() -> None:

@@ -56,13 +56,21 @@ ELASTIC_TOL = 1e-8
 #: A local step (scaled units) below this lets a collapsed trust region count as
 #: evidence of infeasibility (see :meth:`SQPSolver._final_status`).
 LOCAL_STEP_NEGLIGIBLE = 1e-6
-#: Times the l1 weight is raised tenfold (and the radius reset) when the trust region
-#: collapses at an infeasible point, before the solve ends there.
+#: Times the l1 weight is raised tenfold when the trust region collapses at an
+#: infeasible point (the radius then reset) or the violation crawls below
+#: ``penalty_max`` (see INFEASIBLE_STALL_ITER), before the solve ends there.
 PENALTY_BOOSTS = 3
 #: Iterations within which the violation must fall to INFEASIBLE_PROGRESS of its
-#: value while some l1 weight is at ``penalty_max`` and the QP leaves rows elastic;
-#: else the solve ends ``infeasible`` (measured: a window whose pinned exit speed
-#: cannot be reached after a wet patch crawled at a violation of 1.79e-2 from
+#: value while the QP leaves rows elastic (:func:`infeasible_crawl`).  Else, with
+#: the l1 weights at ``penalty_max`` the solve ends ``infeasible``, below it they
+#: are raised tenfold (a boost, see PENALTY_BOOSTS) and the count restarts; with
+#: no boost left it ends ``infeasible`` too.  Below the cap: on generated circuit 19
+#: (``benchmarks/synthetic_circuits.py``, a warm replan that drove into a spin in a
+#: mu 0.36 patch) the violation of one Kamm row crawled from 0.134 to 0.126 in 265
+#: iterations at a weight of 424, to the limit of 300 (55 s); with the boosts the
+#: solve ends ``infeasible`` after 67 (13.5 s), and the planner solves it again from
+#: the guess (``seqlap.planner.RETRY_COLD``).  At the cap (measured: a window whose
+#: pinned exit speed cannot be reached after a wet patch crawled at a violation of 1.79e-2 from
 #: iteration 90 to the limit of 300; another, at penalty_max, at 1.7e-2 with QPs of
 #: 0.06 s each).  With 0.99 (1 % in 15 iterations) the example's window of
 #: ``test_window.py`` that cannot reach its pinned exit crawled from a violation of
@@ -506,7 +514,7 @@ class SQPSolver:
         need_lin = True
         qp_failed = False
         rejected = False  # a step was rejected by the merit since the last accepted one
-        stall: tuple[int, float] | None = None  # (iteration, violation) at the l1 cap
+        stall: tuple[int, float] | None = None  # (iteration, violation): infeasible_crawl
         near: tuple[int, float, float] | None = None  # (iteration, error, f): _acceptable_stall
         stalled = False
         boosts, nu_floor = 0, 0.0  # l1 weight raised where the merit stalled infeasible
@@ -646,17 +654,19 @@ class SQPSolver:
             history.append(record)
             self._emit(record)
             rejected = not accepted
-            if (
-                float(nu_rows.max()) < opt.penalty_max
-                or record["elastic"] == 0
-                or kkt["primal"] <= opt.acceptable_primal
-            ):
-                stall = None
-            elif stall is None or kkt["primal"] < INFEASIBLE_PROGRESS * stall[1]:
-                stall = (it, kkt["primal"])
-            elif it - stall[0] >= INFEASIBLE_STALL_ITER:
-                stalled = True
-                break
+            stall, crawled = infeasible_crawl(
+                stall, it, kkt["primal"], record["elastic"], opt.acceptable_primal
+            )
+            if crawled:
+                # below the cap the weights rise tenfold (one of the PENALTY_BOOSTS);
+                # at the cap, or out of boosts, the solve ends
+                floor = None
+                if float(nu_rows.max()) < opt.penalty_max:
+                    floor = self._boost(boosts, nu_rows, kkt)
+                if floor is None:
+                    stalled = True
+                    break
+                boosts, nu_floor = boosts + 1, floor
             if accepted:
                 w = w_trial
                 lam_o = res.y.reshape(n, lin_.n_o)
@@ -882,9 +892,9 @@ class SQPSolver:
         trust region collapsed (that says nothing about the NLP: the elastic QP is
         always feasible); ``infeasible`` when the merit could not be reduced any more
         at a point that violates the rows (a minimiser of the l1 merit that is not
-        feasible), or when ``stalled``: with the l1 weights at their cap and the
-        linearised rows unmet, the violation fell by less than 10 % in
-        ``INFEASIBLE_STALL_ITER`` iterations (``INFEASIBLE_PROGRESS``);
+        feasible), or when ``stalled``: with the linearised rows unmet, the
+        violation fell by less than 10 % in ``INFEASIBLE_STALL_ITER`` iterations
+        (``INFEASIBLE_PROGRESS``) with the l1 weights at their cap or no boost left;
         else ``max_iterations``.
 
         ``local_step`` is the largest entry of the condensed local step (the Newton
@@ -943,6 +953,31 @@ class SQPSolver:
 def _within(kkt: dict[str, float], primal: float, dual: float, compl: float) -> bool:
     """Whether the KKT errors ``kkt`` (primal, dual, compl) are within these levels."""
     return kkt["primal"] <= primal and kkt["dual"] <= dual and kkt["compl"] <= compl
+
+
+def infeasible_crawl(
+    stall: tuple[int, float] | None,
+    it: int,
+    primal: float,
+    elastic: int,
+    acceptable_primal: float,
+) -> tuple[tuple[int, float] | None, bool]:
+    """Whether the solve crawls with rows it cannot meet: (new ``stall``, crawled).
+
+    ``stall`` is (iteration, violation) where the count began, or None; ``primal``
+    the violation at iteration ``it`` and ``elastic`` the rows its QP left violated.
+    The count runs while the QP leaves rows elastic and the violation is above
+    ``acceptable_primal``; it restarts whenever the violation falls to
+    ``INFEASIBLE_PROGRESS`` of its value at the start.  ``crawled`` is True when
+    ``INFEASIBLE_STALL_ITER`` iterations pass without that (the count then restarts).
+    """
+    if elastic == 0 or primal <= acceptable_primal:
+        return None, False
+    if stall is None or primal < INFEASIBLE_PROGRESS * stall[1]:
+        return (it, primal), False
+    if it - stall[0] >= INFEASIBLE_STALL_ITER:
+        return None, True
+    return stall, False
 
 
 def next_radius(
