@@ -57,14 +57,15 @@ ELASTIC_TOL = 1e-8
 #: evidence of infeasibility (see :meth:`SQPSolver._final_status`).
 LOCAL_STEP_NEGLIGIBLE = 1e-6
 #: Times the l1 weight is raised tenfold when the trust region collapses at an
-#: infeasible point (the radius then reset) or the violation crawls below
-#: ``penalty_max`` (see INFEASIBLE_STALL_ITER), before the solve ends there.
+#: infeasible point (the radius then reset) or, in a warm solve, the violation
+#: crawls below ``penalty_max`` (see INFEASIBLE_STALL_ITER), before the solve ends.
 PENALTY_BOOSTS = 3
 #: Iterations within which the violation must fall to INFEASIBLE_PROGRESS of its
 #: value while the QP leaves rows elastic (:func:`infeasible_crawl`).  Else, with
-#: the l1 weights at ``penalty_max`` the solve ends ``infeasible``, below it they
-#: are raised tenfold (a boost, see PENALTY_BOOSTS) and the count restarts; with
-#: no boost left it ends ``infeasible`` too.  Below the cap: on generated circuit 19
+#: the l1 weights at ``penalty_max`` the solve ends ``infeasible``; in a warm solve
+#: they are counted below the cap too, are then raised tenfold (a boost, see
+#: PENALTY_BOOSTS) and the count restarts, and with no boost left the solve ends
+#: ``infeasible`` too.  Below the cap, warm: on generated circuit 19
 #: (``benchmarks/synthetic_circuits.py``, a warm replan that drove into a spin in a
 #: mu 0.36 patch) the violation of one Kamm row crawled from 0.134 to 0.126 in 265
 #: iterations at a weight of 424, to the limit of 300 (55 s); with the boosts the
@@ -654,15 +655,22 @@ class SQPSolver:
             history.append(record)
             self._emit(record)
             rejected = not accepted
+            # a cold solve counts a crawl at the l1 cap only (a slow one below it may
+            # still converge: MexicoCity at ds 12 m is `optimal` after 107
+            # iterations, and ended `infeasible` after 114 when counted), a warm one
+            # below it too (it may have been led astray; the planner starts again)
+            at_cap = float(nu_rows.max()) >= opt.penalty_max
             stall, crawled = infeasible_crawl(
-                stall, it, kkt["primal"], record["elastic"], opt.acceptable_primal
+                stall,
+                it,
+                kkt["primal"],
+                record["elastic"] if (at_cap or lam_g0 is not None) else 0,
+                opt.acceptable_primal,
             )
             if crawled:
                 # below the cap the weights rise tenfold (one of the PENALTY_BOOSTS);
                 # at the cap, or out of boosts, the solve ends
-                floor = None
-                if float(nu_rows.max()) < opt.penalty_max:
-                    floor = self._boost(boosts, nu_rows, kkt)
+                floor = None if at_cap else self._boost(boosts, nu_rows, kkt)
                 if floor is None:
                     stalled = True
                     break
@@ -894,7 +902,8 @@ class SQPSolver:
         at a point that violates the rows (a minimiser of the l1 merit that is not
         feasible), or when ``stalled``: with the linearised rows unmet, the
         violation fell by less than 10 % in ``INFEASIBLE_STALL_ITER`` iterations
-        (``INFEASIBLE_PROGRESS``) with the l1 weights at their cap or no boost left;
+        (``INFEASIBLE_PROGRESS``) with the l1 weights at their cap, or in a warm
+        solve with no boost left;
         else ``max_iterations``.
 
         ``local_step`` is the largest entry of the condensed local step (the Newton
