@@ -367,8 +367,8 @@ def test_a_solve_stalled_within_the_acceptable_levels_ends_acceptable(monkeypatc
     # 27 (a zero reduced gradient releases none)
     augmented = linearise.Linearizer._augmented
 
-    def hold_all(self, *args):
-        return augmented(self, *args[:-1], np.zeros_like(args[-1]))
+    def hold_all(self, *args, **kwargs):
+        return augmented(self, *args[:-1], np.zeros_like(args[-1]), **kwargs)
 
     monkeypatch.setattr(linearise.Linearizer, "_augmented", hold_all)
     records: list[dict] = []

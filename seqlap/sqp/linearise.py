@@ -99,6 +99,19 @@ AUGMENT_STEPS = (
     (10.0, 1e-2),
     (100.0, 1e-4),
 )
+#: Steps tried after AUGMENT_STEPS at an iterate whose rows are violated by at most
+#: NEAR_VIOLATION (scaled units), before the blocks are clipped.  Measured on the
+#: Berlin rain onset with ``tum_racecar`` (from the SQP's own plan): from its fifth
+#: iterate on, every step up to rho x 100 with a shift of 1e-4 left the Hessian
+#: indefinite, the blocks were clipped, and the replan crept to ``optimal`` in 47
+#: iterations (steps of 2e-3, a dual error stuck at 6e-3 to 2e-2); with rho x 100
+#: and a shift of 0.1 it takes 28, the same lap.  On every iterate (also far from
+#: feasibility) the shift of 0.1 cost the cold solves: generated circuits 0-7 180
+#: iterations against 152, their replans 203 against 196, Sakhir 42 against 14,
+#: Austin 36 against 16; near feasibility only, those are as before (stop 28,
+#: ``docs/HISTORY.md``).
+NEAR_STEPS = ((100.0, 1e-1),)
+NEAR_VIOLATION = 1e-3
 
 
 @dataclass
@@ -291,10 +304,12 @@ class Linearizer:
         aug = None
         H_exact, q_exact = Hred, q
         if self.convexify == "augmented":
+            lo, hi = nlp.lbg.reshape(n, ngs), nlp.ubg.reshape(n, ngs)
+            violation = float(np.max(np.maximum(lo - g, 0.0) + np.maximum(g - hi, 0.0)))
             Hcvx, C, q, rho_used, n_neg, aug = self._augmented(
                 Hred, q, J_o, g_o, lam_other, Y[:, av], nlp.lbw.reshape(n, nb)[:, av],
                 nlp.ubw.reshape(n, nb)[:, av],
-                self._reduced(grad_lag, E),
+                self._reduced(grad_lag, E), near=violation <= NEAR_VIOLATION,
             )  # fmt: skip
         else:
             Hcvx, n_neg = _clip_eigenvalues(Hred, self.min_eig)
@@ -334,7 +349,7 @@ class Linearizer:
         local ones follow them (d_l = e + E d_a, E (N, nl, na))."""
         return grad[:, self.a_v] + np.einsum("kl,kla->ka", grad[:, self.loc_v], E)
 
-    def _augmented(self, H, q, J_o, g_o, lam, y, lb, ub, g_red):
+    def _augmented(self, H, q, J_o, g_o, lam, y, lb, ub, g_red, near: bool = False):
         """Exact reduced Hessian plus rho * J_A'J_A of the active set (see the module).
 
         Active: all equality rows (continuity), inequality rows whose multiplier in
@@ -347,8 +362,9 @@ class Linearizer:
         the model is 0.5*rho*|J_A d + r_A|^2 (r_A the residual at the active bound):
         it vanishes on the active set's linearisation, so with the same active set
         the QP's step and multipliers are the exact-Hessian SQP's.  rho and a diagonal
-        shift grow through AUGMENT_STEPS until the whole reduced Hessian (with Q_aa)
-        has a Cholesky-type factorisation; if none has, the blocks are clipped.
+        shift grow through AUGMENT_STEPS (and, ``near`` a feasible point, NEAR_STEPS)
+        until the whole reduced Hessian (with Q_aa) has a Cholesky-type
+        factorisation; if none has, the blocks are clipped.
 
         Returns:
             (H (N, na, na), C (N, na, na) or None, q, rho, n_negative (-1 if clipped),
@@ -381,8 +397,9 @@ class Linearizer:
         # skipped one), so the QP Hessian is never clipped where the whole schedule
         # would have found a step.  The shift does not stick: a shift kept for the rest
         # of a solve acts as a proximal term and slows the convergence.
-        for i in range(self._aug_first, len(AUGMENT_STEPS)):
-            factor, shift = AUGMENT_STEPS[i]
+        steps = AUGMENT_STEPS + (NEAR_STEPS if near else ())
+        for i in range(self._aug_first, len(steps)):
+            factor, shift = steps[i]
             rho = self.rho * factor
             C = rho * Cs
             Hd = H + rho * S + (self.min_eig if shift is None else shift) * eye
