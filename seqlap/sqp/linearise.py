@@ -114,6 +114,14 @@ NEAR_STEPS = ((100.0, 1e-1),)
 NEAR_VIOLATION = 1e-3
 
 
+def row_violation(nlp: CollocationNLP, g: np.ndarray) -> np.ndarray:
+    """(N, n_gs) violation of each of the rows ``g`` (N, n_gs) of its bounds, in the
+    NLP's units (0 where it is met)."""
+    shape = (nlp.n_intervals, nlp.n_g_stage)
+    lo, hi = nlp.lbg.reshape(shape), nlp.ubg.reshape(shape)
+    return np.maximum(lo - g, 0.0) + np.maximum(g - hi, 0.0)
+
+
 @dataclass
 class Linearisation:
     """Condensed linearisation of the NLP at one iterate (all arrays batched over N).
@@ -134,6 +142,7 @@ class Linearisation:
             multiplier of a variable's bound.
         n_negative: negative eigenvalues of the reduced blocks (``clip``), or -1 when
             ``augmented`` fell back to clipping.
+        violation: (N, n_gs) each row's violation of its bounds (:func:`row_violation`).
         C: (N, na, na) coupling blocks P[k, k+1] of the augmented Hessian, or None.
         rho: the augmentation weight used (0 when clipped).
         J_cc, J_oc: (N, nl, nl), (N, n_o, nl) Jacobians of the local / other rows
@@ -156,6 +165,7 @@ class Linearisation:
     grad_lag: np.ndarray
     lam_local: np.ndarray
     n_negative: int
+    violation: np.ndarray
     timings: dict
     C: np.ndarray | None = None
     rho: float = 0.0
@@ -303,13 +313,13 @@ class Linearizer:
         rho_used = 0.0
         aug = None
         H_exact, q_exact = Hred, q
+        violation = row_violation(nlp, g)
         if self.convexify == "augmented":
-            lo, hi = nlp.lbg.reshape(n, ngs), nlp.ubg.reshape(n, ngs)
-            violation = float(np.max(np.maximum(lo - g, 0.0) + np.maximum(g - hi, 0.0)))
             Hcvx, C, q, rho_used, n_neg, aug = self._augmented(
                 Hred, q, J_o, g_o, lam_other, Y[:, av], nlp.lbw.reshape(n, nb)[:, av],
                 nlp.ubw.reshape(n, nb)[:, av],
-                self._reduced(grad_lag, E), near=violation <= NEAR_VIOLATION,
+                self._reduced(grad_lag, E),
+                near=float(np.max(violation, initial=0.0)) <= NEAR_VIOLATION,
             )  # fmt: skip
         else:
             Hcvx, n_neg = _clip_eigenvalues(Hred, self.min_eig)
@@ -328,6 +338,7 @@ class Linearizer:
             grad_lag=grad_lag,
             lam_local=lam_local,
             n_negative=n_neg,
+            violation=violation,
             C=C,
             rho=rho_used,
             H_exact=H_exact if C is not None else None,

@@ -36,7 +36,7 @@ from seqlap.collocation import CollocationNLP
 from seqlap.errors import SeqlapError
 from seqlap.sqp.active_set import ActiveSetQP
 from seqlap.sqp.backends import REFINE, RescuedQP, make_backend
-from seqlap.sqp.linearise import Linearizer, local_multipliers
+from seqlap.sqp.linearise import Linearizer, local_multipliers, row_violation
 from seqlap.sqp.qp import QPStructure, sym_matvec
 
 log = logging.getLogger(__name__)
@@ -409,12 +409,6 @@ class SQPSolver:
         dt, g = self.lin.ev.values(nlp.blocks(w), P)
         return float(np.sum(dt) + 0.5 * w @ (nlp.Q @ w)), g
 
-    def _violation(self, g: np.ndarray) -> np.ndarray:
-        """Violation of each row (N, n_gs) in the NLP's units."""
-        shape = (self.nlp.n_intervals, self.nlp.n_g_stage)
-        lo, hi = self.nlp.lbg.reshape(shape), self.nlp.ubg.reshape(shape)
-        return np.maximum(lo - g, 0.0) + np.maximum(g - hi, 0.0)
-
     def _stage_multipliers(self, lam_local: np.ndarray, lam_o: np.ndarray) -> np.ndarray:
         """(N, n_gs) multipliers of every row of each interval from the local rows'
         (N, n_local) and the other rows' (N, n_o)."""
@@ -462,7 +456,7 @@ class SQPSolver:
         wrong = np.where(~np.isfinite(hi) & (lam > 0), lam, 0.0) + np.where(
             ~np.isfinite(lo) & (lam < 0), -lam, 0.0
         )
-        primal = float(np.max(self._violation(g), initial=0.0))
+        primal = float(np.max(lin.violation, initial=0.0))
         s_max = 100.0
         n_tot = lam.size + lam_x.size
         s_d = max(s_max, (np.abs(lam).sum() + np.abs(lam_x).sum()) / n_tot) / s_max
@@ -528,7 +522,7 @@ class SQPSolver:
                 timings["condense"] += lin.timings["local"] + lin.timings["condense"]
                 kkt = self._kkt(lin, w, lam_o)
                 self._last_rho = lin.rho
-                viol0 = self._violation(lin.g)  # (N, n_gs) at the iterate
+                viol0 = lin.violation  # (N, n_gs) at the iterate
                 local_step = float(np.max(np.abs(lin.e), initial=0.0))
             if _within(kkt, opt.tol_primal, opt.tol_dual, opt.tol_compl):
                 status = "optimal"
@@ -598,7 +592,7 @@ class SQPSolver:
             w_trial = self._step(w, dm, lin, de0)
             f_t, g_t = self._values_at(w_trial, P)
             phi0 = lin.f + pen0
-            phi_t = f_t + float(np.sum(self._violation(g_t) @ nu_rows))
+            phi_t = f_t + float(np.sum(row_violation(self.nlp, g_t) @ nu_rows))
             ared = phi0 - phi_t
             ratio = ared / pred if pred > 0 else (1.0 if ared >= 0 else -1.0)
             step_inf = float(np.max(np.abs(d), initial=0.0))
@@ -630,7 +624,7 @@ class SQPSolver:
                     z_j, y_j = res2.z, res2.y
                     w_soc = self._step(w, d_j, lin, de)
                     f_s, g_j = self._values_at(w_soc, P)
-                    phi_s = f_s + float(np.sum(self._violation(g_j) @ nu_rows))
+                    phi_s = f_s + float(np.sum(row_violation(self.nlp, g_j) @ nu_rows))
                     ratio_s = (phi0 - phi_s) / pred if pred > 0 else -1.0
                     if ratio_s >= opt.eta:
                         w_trial, ratio, res, phi_t = w_soc, ratio_s, res2, phi_s
@@ -800,7 +794,7 @@ class SQPSolver:
             return False
         if f_t > f0 - opt.eta * pred_f:
             return False
-        viol_t = float(np.max(self._violation(g_t), initial=0.0))
+        viol_t = float(np.max(row_violation(self.nlp, g_t), initial=0.0))
         return viol_t <= max(opt.max_violation_f_step, kkt["primal"])
 
     def _lagrangian_step(
@@ -849,7 +843,7 @@ class SQPSolver:
         pred_l = pred_f + c0
         if not pred_l > 0.0 or (lin.f + c0) - (f_t + term(g_t)) < opt.eta * pred_l:
             return False
-        return float(np.max(self._violation(g_t), initial=0.0)) <= opt.max_violation_f_step
+        return float(np.max(row_violation(self.nlp, g_t), initial=0.0)) <= opt.max_violation_f_step
 
     def _boost(self, boosts: int, nu_rows: np.ndarray, kkt: dict[str, float]) -> float | None:
         """The raised floor of the l1 weights when the trust region has collapsed at
