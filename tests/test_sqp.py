@@ -145,10 +145,22 @@ def test_lagrangian_step_rule(setup) -> None:
     g_w = lin.g.copy()
     g_w[k, row] += np.sign(lam) * delta
     assert not sqp._lagrangian_step(lin, y, f_up, g_w, pred_f, kkt)
-    # a violation beyond max_violation_f_step; no predicted decrease; switched off
+    # the trial point may violate a row beyond max_violation_f_step (the f-step's
+    # cap), up to max_violation_l_step, not further
+    opt = sqp.options
+    assert opt.max_violation_l_step > 2 * opt.max_violation_f_step
+    mid = 0.5 * (opt.max_violation_f_step + opt.max_violation_l_step)
+    g_mid = lin.g.copy()
+    g_mid[k, row] -= np.sign(lam) * mid
+    f_mid = lin.f + 0.5 * abs(lam) * mid
+    assert not sqp._objective_step(lin.f, lin.f - pred_f, g_mid, pred_f, kkt)
+    assert sqp._lagrangian_step(lin, y, f_mid, g_mid, pred_f, kkt)
+    # a violation beyond max_violation_l_step; no predicted decrease; switched off
     g_big = lin.g.copy()
-    g_big[k, row] -= np.sign(lam) * 10 * sqp.options.max_violation_f_step
+    g_big[k, row] -= np.sign(lam) * 2 * opt.max_violation_l_step
     assert not sqp._lagrangian_step(lin, y, f_up, g_big, pred_f, kkt)
+    tight = _sqp(nlp, max_iter=0, max_violation_l_step=opt.max_violation_f_step)
+    assert not tight._lagrangian_step(lin, y, f_mid, g_mid, pred_f, kkt)
     assert not sqp._lagrangian_step(lin, y, f_up, g_t, -pred_f, kkt)
     # only near a feasible point: not from an iterate that violates a row by more
     assert not sqp._lagrangian_step(lin, y, f_up, g_t, pred_f, {"primal": 1.0})

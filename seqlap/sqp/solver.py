@@ -233,6 +233,17 @@ class SQPOptions:
             ``handling_track`` 96 both; the Berlin scenarios (6, 8, 21), the 50
             random updates and the torque-vectoring replans of stop 18 the same
             iterations.
+        max_violation_l_step: largest row violation (NLP units) at the trial point
+            of an l-step; the iterate itself must be within
+            ``max_violation_f_step``.  The Lagrangian carries the rows'
+            second-order term, and the next linearisation restores their
+            violation, so the trial point may be further out than an f-step's.
+            0.1 against 1e-2 (stop 29), measured: the 23 shared tracks cold 514
+            iterations against 652, the same laps (``handling_track`` 60 against
+            139, Berlin 27 against 42, Shanghai 49 against 67); a Berlin friction
+            increase (every mu x 1.12, from the cold plan at mu = 1) 27 against
+            46; ``tum_racecar``'s Berlin rain onset and oil spot 20 and 56 against
+            28 and 74.
         active_set: solve each QP first on the last QP's active set (one sparse
             LDL', verified; :mod:`seqlap.sqp.active_set`), the back end only when
             that guess does not verify within a few active-set rounds.
@@ -274,6 +285,7 @@ class SQPOptions:
     max_violation_f_step: float = 1e-2
     damp_local_step: bool = True
     lagrangian_step: bool = True
+    max_violation_l_step: float = 0.1
     qp_settings: dict[str, Any] = field(default_factory=dict)
     callback: Callable[[dict[str, Any]], None] | None = None
 
@@ -811,12 +823,12 @@ class SQPSolver:
         ones, and the trust region crawls.  L = f + lam'(g - bound) with the QP's
         multipliers (and the local rows' from stationarity) carries that
         second-order term with the right sign.  Taken near a feasible point only:
-        when no row is violated by more than ``max_violation_f_step``, at the
-        iterate and at the trial point, and L falls by at least eta of the model's
-        decrease.  (Far from feasibility the QP's multipliers do not make L a
-        merit: on the cold example at ds = 20 m without the damped local step, l-steps
-        at violations of about 1 turned a ``failed`` solve into an ``infeasible``
-        one.)
+        when no row is violated by more than ``max_violation_f_step`` at the
+        iterate and ``max_violation_l_step`` at the trial point, and L falls by at
+        least eta of the model's decrease.  (Far from feasibility the QP's
+        multipliers do not make L a merit: on the cold example at ds = 20 m without
+        the damped local step, l-steps at violations of about 1 turned a ``failed``
+        solve into an ``infeasible`` one.)
         """
         opt = self.options
         if (
@@ -843,7 +855,7 @@ class SQPSolver:
         pred_l = pred_f + c0
         if not pred_l > 0.0 or (lin.f + c0) - (f_t + term(g_t)) < opt.eta * pred_l:
             return False
-        return float(np.max(row_violation(self.nlp, g_t), initial=0.0)) <= opt.max_violation_f_step
+        return float(np.max(row_violation(self.nlp, g_t), initial=0.0)) <= opt.max_violation_l_step
 
     def _boost(self, boosts: int, nu_rows: np.ndarray, kkt: dict[str, float]) -> float | None:
         """The raised floor of the l1 weights when the trust region has collapsed at
