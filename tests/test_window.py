@@ -121,8 +121,9 @@ def test_a_window_whose_pinned_exit_cannot_be_reached_is_infeasible(planned) -> 
         statuses[planner.solver_name] = sol.status
         assert sol.max_violation > 1e-2
         assert planner.last is first
-    # the SQP says so (by the stall rule: the violation at the l1 cap fell by less
-    # than 10 % in 15 iterations; 38 iterations, 1.2 s)
+    # the SQP says so (by the stall rule: with rows left elastic the violation fell
+    # by less than 10 % in 15 iterations; 22 iterations, 0.65 s, since stop 29 ends
+    # a warm solve's first crawl below the l1 cap too; 38 at the cap before)
     assert statuses == {"sqp": "infeasible", "ipopt": "infeasible"}
 
 

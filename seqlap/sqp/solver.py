@@ -57,20 +57,22 @@ ELASTIC_TOL = 1e-8
 #: evidence of infeasibility (see :meth:`SQPSolver._final_status`).
 LOCAL_STEP_NEGLIGIBLE = 1e-6
 #: Times the l1 weight is raised tenfold when the trust region collapses at an
-#: infeasible point (the radius then reset) or, in a warm solve, the violation
-#: crawls below ``penalty_max`` (see INFEASIBLE_STALL_ITER), before the solve ends.
+#: infeasible point (the radius then reset) before the solve ends.
 PENALTY_BOOSTS = 3
 #: Iterations within which the violation must fall to INFEASIBLE_PROGRESS of its
-#: value while the QP leaves rows elastic (:func:`infeasible_crawl`).  Else, with
-#: the l1 weights at ``penalty_max`` the solve ends ``infeasible``; in a warm solve
-#: they are counted below the cap too, are then raised tenfold (a boost, see
-#: PENALTY_BOOSTS) and the count restarts, and with no boost left the solve ends
-#: ``infeasible`` too.  Below the cap, warm: on generated circuit 19
+#: value while the QP leaves rows elastic (:func:`infeasible_crawl`).  Else the
+#: solve ends ``infeasible``: with the l1 weights at ``penalty_max``, or in a warm
+#: solve at any weight.  Below the cap, warm: on generated circuit 19
 #: (``benchmarks/synthetic_circuits.py``, a warm replan that drove into a spin in a
 #: mu 0.36 patch) the violation of one Kamm row crawled from 0.134 to 0.126 in 265
-#: iterations at a weight of 424, to the limit of 300 (55 s); with the boosts the
-#: solve ends ``infeasible`` after 67 (13.5 s), and the planner solves it again from
-#: the guess (``seqlap.planner.RETRY_COLD``).  At the cap (measured: a window whose
+#: iterations at a weight of 424, to the limit of 300 (55 s); stop 28 counted such
+#: crawls and raised the weights tenfold (at most PENALTY_BOOSTS times) before it
+#: ended the solve, after 67 iterations (window: 83); since stop 29 the first
+#: crawl ends it, after 35, and the planner solves it again from the guess
+#: (``seqlap.planner.RETRY_COLD``).  Of all the warm solves of
+#: ``benchmarks/random_updates.py`` (full lap and automatic windows) and of
+#: generated circuits 0-23, only those two crawled, and the boosts had not
+#: helped them.  At the cap (measured: a window whose
 #: pinned exit speed cannot be reached after a wet patch crawled at a violation of 1.79e-2 from
 #: iteration 90 to the limit of 300; another, at penalty_max, at 1.7e-2 with QPs of
 #: 0.06 s each).  With 0.99 (1 % in 15 iterations) the example's window of
@@ -674,13 +676,9 @@ class SQPSolver:
                 opt.acceptable_primal,
             )
             if crawled:
-                # below the cap the weights rise tenfold (one of the PENALTY_BOOSTS);
-                # at the cap, or out of boosts, the solve ends
-                floor = None if at_cap else self._boost(boosts, nu_rows, kkt)
-                if floor is None:
-                    stalled = True
-                    break
-                boosts, nu_floor = boosts + 1, floor
+                # the solve ends: at the cap, or warm (see INFEASIBLE_STALL_ITER)
+                stalled = True
+                break
             if accepted:
                 w = w_trial
                 lam_o = res.y.reshape(n, lin_.n_o)
