@@ -114,17 +114,20 @@ def test_a_window_whose_pinned_exit_cannot_be_reached_is_infeasible(planned) -> 
     k = int(np.argmax(first.ax_mps2))
     patch = [CirclePatch(float(first.x_m[k]), float(first.y_m[k]), 15.0, 0.3)]
     window = (float(ipopt.track.s_m[k]) - 150.0, 195.0)
-    statuses = {}
+    statuses, iterations = {}, {}
     for planner in (sqp, ipopt):
         _back_to(planner, first)
         sol = planner.replan(patch, window=window)
         statuses[planner.solver_name] = sol.status
+        iterations[planner.solver_name] = sol.iterations
         assert sol.max_violation > 1e-2
         assert planner.last is first
     # the SQP says so (by the stall rule: with rows left elastic the violation fell
-    # by less than 10 % in 15 iterations; 22 iterations, 0.65 s, since stop 29 ends
-    # a warm solve's first crawl below the l1 cap too; 38 at the cap before)
+    # by less than 10 % in 15 iterations), at the first such crawl: a warm solve ends
+    # there below the l1 cap too (22 iterations, 0.65 s, measured; 38 when the
+    # weights first had to climb to the cap)
     assert statuses == {"sqp": "infeasible", "ipopt": "infeasible"}
+    assert iterations["sqp"] < 30
 
 
 def test_an_automatic_window_covers_the_change_with_lead_and_tail() -> None:
