@@ -46,9 +46,9 @@ CONVERGED = ("optimal", "acceptable")
 #: 19 (``benchmarks/synthetic_circuits.py``, its fourth update, a 25 m circle of
 #: mu 0.36 on the line): from the plan the SQP drove into a spin in the patch
 #: (slip angle 0.49 rad, speed down to 6.5 m/s) with one rear Kamm row 0.13 over
-#: its limit, a point of least violation, and ended ``infeasible`` after 67
-#: iterations (13.5 s); from the guess it is ``optimal`` in 39 (about 7 s), 0.14 s above
-#: a cold IPOPT solve.  ``max_iterations`` is not among them: it is also how a
+#: its limit, a point of least violation, and ended ``infeasible`` after 35
+#: iterations (stop 29; 67 at stop 28); from the guess it is ``optimal`` in 24, 0.14 s
+#: above a cold IPOPT solve.  ``max_iterations`` is not among them: it is also how a
 #: solve ends at the caller's ``max_time_s``, which a second solve would overrun.
 RETRY_COLD = ("infeasible", "failed")
 #: NLP solvers by name: the SQP of :mod:`seqlap.sqp` and the IPOPT reference.

@@ -907,8 +907,7 @@ class SQPSolver:
         feasible), or when ``stalled``: with the linearised rows unmet, the
         violation fell by less than 10 % in ``INFEASIBLE_STALL_ITER`` iterations
         (``INFEASIBLE_PROGRESS``) with the l1 weights at their cap, or in a warm
-        solve with no boost left;
-        else ``max_iterations``.
+        solve at any weight; else ``max_iterations``.
 
         ``local_step`` is the largest entry of the condensed local step (the Newton
         step on the collocation and load-transfer rows), which the trust region does
