@@ -15,7 +15,10 @@ bar figure of the times.  Cases:
   window.  The window rows replan the window that ``Planner.replan(...,
   window="auto")`` places (:func:`seqlap.window.window_around`: from 150 m before
   the intervals whose friction changed, at least 500 m); a change all over the lap
-  (the rain onset) has none.
+  (the rain onset) has none.  The ``(window first)`` rows are the full-lap replans
+  of a :class:`seqlap.Planner` (``window_first``, its default): that window
+  first where the plan violates the new rows, then the full lap from the stitched
+  plan (iterations "window+lap").
 
 Times are medians of ``--repeats`` runs (default 3) of the same solve, measured
 back to back in one process; a replan's time runs from the update's arrival to
@@ -81,7 +84,7 @@ class Row:
     solver: str
     status: str
     lap_time_s: float
-    iterations: int
+    iterations: int | str  # "window+lap" for a window-first replan
     time_s: float
     diff_s: float = float("nan")
     ratio: float = float("nan")
@@ -195,6 +198,7 @@ def replan_rows(
     # the window a planner places itself (Planner.replan(..., window="auto")); none
     # for a change all over the lap
     span = window_around(changed_intervals(p1, p0), prob.nlp.ds_m)
+    sqp_wins: dict[str, SQPSolver] = {}  # the window's SQP solver of each back end
     if span is not None:
         win = make_window(prob.nlp, *span)
         lam_x = np.asarray(first.lam_x).reshape(prob.nlp.n_intervals, prob.nlp.n_blk)
@@ -210,6 +214,7 @@ def replan_rows(
         }
         for name in prob.sqp:
             sqp_win = SQPSolver(win.nlp, SQPOptions(qp=name, max_iter=prob.sqp_iter))
+            sqp_wins[name] = sqp_win
 
             def window_before(s=sqp_win):
                 # an empty active-set layer: the first QP's set is guessed from the
@@ -257,6 +262,35 @@ def replan_rows(
             r, t = _median_run(warm_sqp, repeats, setup=lambda then=sqp_before: fitted_before(then))
             lap = prob.nlp.lap_time(r.w, p1)
             row = Row(case, label, _status(r), lap, r.iterations, t, lap - ref)
+            rows.append(_quality(row, prob.nlp, r.w, p1, cold.w))
+            if name not in sqp_wins:
+                continue
+
+            def window_first(s=solver, s_win=sqp_wins[name], start=start):
+                # as Planner(window_first=True): the window around the change first
+                # where the plan violates the new rows there, then the full lap from
+                # the stitched plan (from the plan itself if the window fails)
+                params = prob.params(before.patched(update))
+                changed = changed_intervals(params, p0)
+                if not np.any(s.interval_violation(start.w, params)[changed] > 1e-6):
+                    return s.solve(params, start.w, start.lam_g), None
+                w0, lam0 = win.start(start.w, start.lam_g)
+                rw = s_win.solve(win.params(params), w0, lam0)
+                w, lam = start.w, start.lam_g
+                if rw.status in ("optimal", "acceptable"):
+                    w, lam = win.stitch(start.w, start.lam_g, rw.w, rw.lam_g)
+                return s.solve(params, w, lam), rw
+
+            def window_first_before(s=solver, s_win=sqp_wins[name]):
+                s.forget_active_set()
+                s_win.forget_active_set()
+
+            (r, rw), t = _median_run(
+                window_first, repeats, setup=lambda then=window_first_before: fitted_before(then)
+            )
+            lap = prob.nlp.lap_time(r.w, p1)
+            its = f"{rw.iterations}+{r.iterations}" if rw is not None else r.iterations
+            row = Row(case, f"{label} (window first)", _status(r), lap, its, t, lap - ref)
             rows.append(_quality(row, prob.nlp, r.w, p1, cold.w))
     return rows
 
@@ -355,7 +389,7 @@ def read_rows(stem: str) -> list[Row]:
                 solver=r["solver"],
                 status=r["status"],
                 lap_time_s=float(r["lap_time_s"]),
-                iterations=int(r["iterations"]),
+                iterations=int(r["iterations"]) if r["iterations"].isdigit() else r["iterations"],
                 time_s=float(r["time_s"]),
                 diff_s=float(r["diff_s"]),
                 ratio=float(r["ratio"]),

@@ -4,7 +4,9 @@ Berlin (or ``--track``), ``devbot``, double track.  The first plan is a cold IPO
 solve on mu = 1, adopted by the replanner.  Then ``--updates`` random circles arrive
 one after the other (centre uniform on the track surface, radius 3..15 m, mu uniform
 in 0.3..1.2), each applied on top of the map so far and replanned warm from the
-previous plan with ``--solver``.
+previous plan with ``--solver`` (a full-lap SQP replan through the window around
+the change first where the plan violates the new rows, ``Planner(window_first=True)``;
+``--no-window-first`` starts it from the plan itself).
 Every ``--check-every``-th update is also solved cold with IPOPT, and the lap-time
 difference to the warm replan is reported (goal: within 0.01 s; counted both ways,
 and as "not slower than cold by more than 0.01 s", since a warm start that beats
@@ -93,6 +95,12 @@ def main(argv: list[str] | None = None) -> int:
         "or by the planner's own window placement (auto)",
     )
     parser.add_argument(
+        "--no-window-first",
+        action="store_true",
+        help="full-lap replans start from the plan itself (Planner(window_first=False)), "
+        "not from a replan of the window around the change first",
+    )
+    parser.add_argument(
         "--fallback",
         action="store_true",
         help="let a failed SQP replan fall back to IPOPT (counted separately); default off, "
@@ -113,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         qp=args.qp,
         tyre_friction=args.tyre_friction,
         fallback=args.fallback,
+        window_first=not args.no_window_first,
     )
     checker = Planner(track, "devbot", 1.0, solver="ipopt", tyre_friction=args.tyre_friction)
     # the first plan is a cold IPOPT solve, handed to the replanner
@@ -159,6 +168,9 @@ def main(argv: list[str] | None = None) -> int:
             f"mu {patch.mu:.2f}: {sol.solver:5s} {sol.status:14s} lap {sol.lap_time_s:8.3f} s "
             f"{sol.iterations:4d} it {t:6.2f} s"
         )
+        if "window_first" in sol.stats:
+            first_win = sol.stats["window_first"]
+            line += f" (after {first_win['iterations']} it on the window, {first_win['status']})"
         if window == "auto":
             line += note
         elif window is not None:

@@ -197,6 +197,12 @@ def _add_replan_parser(sub: Any) -> None:
         "'auto': a stretch around where the friction changed, placed by the planner "
         "(the full lap where that does not converge)",
     )
+    p.add_argument(
+        "--no-window-first",
+        action="store_true",
+        help="a full-lap SQP replan starts from the plan itself, not from a replan of the "
+        "window around a local change that the plan no longer meets (the default)",
+    )
     _add_problem_arguments(p)
     p.set_defaults(func=_cmd_replan, vehicle=None)
 
@@ -271,15 +277,22 @@ def _cmd_replan(args: argparse.Namespace) -> int:
         replan["optimiser_time_s"] = float(sol.solve_time_s)
         replan["warm_start"] = not args.cold
         replan["lap_time_change_s"] = sol.lap_time_s - first.lap_time_s
-        if "window" in sol.stats:
-            replan["window"] = sol.stats["window"]
+        for key in ("window", "window_first"):
+            if key in sol.stats:
+                replan[key] = sol.stats[key]
         summary["replan"] = replan
         statuses.append(sol.status)
         if not args.quiet:
             print(
                 f"seqlap: replan {sol.status}, lap time {sol.lap_time_s:.3f} s "
-                f"({sol.lap_time_s - first.lap_time_s:+.3f} s), {sol.iterations} iterations, "
-                f"{replan['solve_time_s']:.2f} s from update to solution",
+                f"({sol.lap_time_s - first.lap_time_s:+.3f} s), {sol.iterations} iterations"
+                + (
+                    f" after {sol.stats['window_first']['iterations']} on the window around "
+                    "the change, "
+                    if "window_first" in sol.stats
+                    else ", "
+                )
+                + f"{replan['solve_time_s']:.2f} s from update to solution",
                 file=sys.stderr,
             )
         _write_outputs(args, planner, sol, before=(first, friction_before))
@@ -412,6 +425,7 @@ def _make_planner(args: argparse.Namespace, track_path: str | None, friction: An
         tyre_friction=args.tyre_friction,
         basis=basis,
         fallback=not args.no_fallback,
+        window_first=not getattr(args, "no_window_first", False),
     )
 
 

@@ -200,6 +200,19 @@ class Planner:
             by the SQP from the initial guess; ``stats["warm_attempt"]`` then holds
             the warm solve's status, iterations and time, and ``solve_time_s``
             counts both.
+        window_first: with ``solver="sqp"``, a warm full-lap replan after a local
+            update that the plan no longer meets (it asks for more grip than the
+            new map gives) first replans the automatic window around the change
+            (as ``replan(..., window="auto")``) and then the full lap from the
+            stitched plan: the window restores feasibility where the change is,
+            and the full lap only has to carry the change's effect along the lap.
+            ``stats["window_first"]`` then holds the window, its status, iterations
+            and time (counted in ``solve_time_s``; the solution's ``iterations``
+            are the full lap's).  A window that does not converge leaves the full
+            lap to start from the plan.  Measured on Berlin, 50 random circles in
+            a row (``benchmarks/random_updates.py``, the same run): median 0.40 s
+            against 0.55 s, p90 0.77 s against 1.42 s, max 1.18 s against 2.28 s;
+            see ``docs/HISTORY.md`` (stop 30).
     """
 
     def __init__(
@@ -217,6 +230,7 @@ class Planner:
         solver_options: dict[str, Any] | None = None,
         tyre_friction: str = "reference",
         fallback: bool = True,
+        window_first: bool = True,
     ):
         if solver not in SOLVERS:
             raise InputError(f"unknown solver {solver!r}: choose one of {', '.join(SOLVERS)}")
@@ -252,6 +266,7 @@ class Planner:
             )
         self.solver_name = solver
         self.fallback = bool(fallback) and solver == "sqp"
+        self.window_first = bool(window_first)
         self._fallback_solver: Any = None
         self.qp_name = qp if solver == "sqp" else None
         self.basis = basis or FrictionBasis()
@@ -393,10 +408,9 @@ class Planner:
                 return sol
             if cold or self._last is None:
                 w0 = initial_guess(self.nlp, params)
-                lam = None
+                sol = self._run(params, w0, None, fit_time_s=fit_time, t_start=t_start)
             else:
-                w0, lam = self._last.w, self._last.lam_g
-            sol = self._run(params, w0, lam, fit_time_s=fit_time, t_start=t_start)
+                sol = self._run_warm(params, fit_time_s=fit_time, t_start=t_start)
             self._accept(new_map, params, sol)
             return sol
 
@@ -512,6 +526,55 @@ class Planner:
             stats={**full.stats, "window": info},
             solve_time_s=full.solve_time_s + sol.solve_time_s,
         )
+
+    def _run_warm(self, params, *, fit_time_s: float, t_start: float) -> Solution:
+        """A warm full-lap replan from the last plan, through the window around the
+        change first where :meth:`_window_first_span` places one (see ``window_first``)."""
+        last = self._last
+        span = self._window_first_span(params)
+        if span is None:
+            return self._run(params, last.w, last.lam_g, fit_time_s=fit_time_s, t_start=t_start)
+        first = self._run_window(params, span, fit_time_s=fit_time_s, t_start=t_start)
+        start = first if first.status in CONVERGED else last
+        full = self._run(params, start.w, start.lam_g, fit_time_s=fit_time_s, t_start=t_start)
+        info = {
+            "s_start_m": span[0],
+            "length_m": span[1],
+            "status": first.status,
+            "iterations": first.iterations,
+            "solve_time_s": first.solve_time_s,
+        }
+        if "reason" in first.stats:
+            info["reason"] = first.stats["reason"]
+        return replace(
+            full,
+            stats={**full.stats, "window_first": info},
+            solve_time_s=full.solve_time_s + first.solve_time_s,
+        )
+
+    def _window_first_span(self, params: np.ndarray) -> tuple[float, float] | None:
+        """The window (s_start_m, length_m) a warm full-lap replan solves first: the
+        automatic window around the intervals whose friction changed
+        (:func:`seqlap.window.window_around`), where the plan violates the new
+        friction's rows there.  None (the full lap at once) without
+        ``window_first``, with IPOPT, after :meth:`adopt` (the plan's friction is
+        not known), when nothing changed or the change spans too much of the lap,
+        and when the plan still meets the new rows (a friction increase, or a
+        patch the line does not use at its limit: the plan is a good start as it
+        is)."""
+        from seqlap.window import window_around
+
+        if not self.window_first or self.solver_name != "sqp":
+            return None
+        changed = self._changed_intervals(params)
+        if changed is None or not changed.any():
+            return None
+        span = window_around(changed, self.nlp.ds_m)
+        if span is None:
+            return None
+        viol = self._solver.interval_violation(self._last.w, params)
+        tol = max(PRIMAL_TOL, self._last.max_violation)
+        return span if np.any(viol[changed] > tol) else None
 
     def _changed_intervals(self, params: np.ndarray) -> np.ndarray | None:
         """(N,) mask of the intervals whose friction parameters in ``params`` (N, n_p)

@@ -197,6 +197,46 @@ def test_an_automatic_window_that_fails_is_followed_by_the_full_lap(planned, mon
     assert sqp.last is sol
 
 
+def test_a_full_lap_replan_solves_the_window_around_a_local_change_first(
+    planned, monkeypatch
+) -> None:
+    ipopt, first, patch, s_patch = planned
+    track = ipopt.track
+    direct = Planner(track, "devbot", 1.0, window_first=False)
+    staged = Planner(track, "devbot", 1.0)
+    for planner in (direct, staged):
+        _back_to(planner, first)
+        assert planner.replan(None).status == "optimal"  # a plan of its own (friction known)
+    at_once = direct.replan(patch)
+    sol = staged.replan(patch)
+    assert "window_first" not in at_once.stats
+    info = sol.stats["window_first"]
+    assert info["status"] == "optimal" and info["iterations"] > 0
+    # the automatic window around the patch (150 m of lead before it)
+    lead = (s_patch - info["s_start_m"]) % track.length_m
+    assert 150.0 < lead < 150.0 + 2 * 25.0 + staged.nlp.ds_m
+    # then the full lap: optimal on the whole lap, the same lap as at once
+    assert sol.status == "optimal" and sol.max_violation <= 1e-6
+    assert sol.lap_time_s == pytest.approx(at_once.lap_time_s, abs=1e-3)
+    assert sol.solve_time_s > info["solve_time_s"] > 0.0
+    assert staged.last is sol
+    # where the plan meets the new rows, the full lap at once: the rule's violation
+    # is the lap's (0 at the plan for its own map, beyond the tolerance after the patch)
+    solver = staged._solver
+    viol = solver.interval_violation(sol.w, staged._params)
+    assert viol.shape == (staged.nlp.n_intervals,) and viol.max() <= 1e-6
+    patched = staged.nlp.fit_friction(track, staged.friction.patched(tuple(patch)), staged.basis)
+    assert solver.interval_violation(first.w, patched[0]).max() > 1e-6
+    monkeypatch.setattr(solver, "interval_violation", lambda w, p: np.zeros(len(p)))
+    again = staged.replan([CirclePatch(patch[0].x_m, patch[0].y_m, 25.0, 0.5)])
+    assert again.status == "optimal" and "window_first" not in again.stats
+    monkeypatch.undo()
+    # an adopted plan's friction is not known: the full lap at once
+    _back_to(staged, first)
+    adopted = staged.replan(patch)
+    assert adopted.status == "optimal" and "window_first" not in adopted.stats
+
+
 def test_total_time_counts_the_finished_solution(planned, monkeypatch) -> None:
     """``total_time_s`` runs to the returned Solution, including its evaluation of
     the lap (made slow here), for a full-lap and a windowed replan."""
