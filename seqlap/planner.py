@@ -209,7 +209,9 @@ class Planner:
             ``stats["window_first"]`` then holds the window, its status, iterations
             and time (counted in ``solve_time_s``; the solution's ``iterations``
             are the full lap's).  A window that does not converge leaves the full
-            lap to start from the plan.  Measured on Berlin, 50 random circles in
+            lap to start from the plan.  With ``max_time_s`` in ``solver_options``
+            the window and the full lap share it: the full lap gets what the window
+            left.  Measured on Berlin, 50 random circles in
             a row (``benchmarks/random_updates.py``, the same run): median 0.40 s
             against 0.55 s, p90 0.77 s against 1.42 s, max 1.18 s against 2.28 s;
             see ``docs/HISTORY.md`` (stop 30).
@@ -536,7 +538,11 @@ class Planner:
             return self._run(params, last.w, last.lam_g, fit_time_s=fit_time_s, t_start=t_start)
         first = self._run_window(params, span, fit_time_s=fit_time_s, t_start=t_start)
         start = first if first.status in CONVERGED else last
-        full = self._run(params, start.w, start.lam_g, fit_time_s=fit_time_s, t_start=t_start)
+        limit = self._solver.options.max_time_s
+        full = self._run(
+            params, start.w, start.lam_g, fit_time_s=fit_time_s, t_start=t_start,
+            max_time_s=None if limit is None else max(0.0, limit - first.solve_time_s),
+        )  # fmt: skip
         info = {
             "s_start_m": span[0],
             "length_m": span[1],
@@ -650,13 +656,24 @@ class Planner:
             params, w, _NOT_RUN, lam_g, stats, self.solver_name, self.qp_name, 0.0, t_start
         )
 
-    def _run(self, params, w0, lam, *, fit_time_s: float, t_start: float) -> Solution:
+    def _run(
+        self,
+        params,
+        w0,
+        lam,
+        *,
+        fit_time_s: float,
+        t_start: float,
+        max_time_s: float | None = None,
+    ) -> Solution:
+        """The full lap from ``w0``, ``lam`` (None: cold); ``max_time_s`` bounds the
+        SQP's first solve in place of its option (see :meth:`_run_warm`)."""
         solver, qp = self.solver_name, self.qp_name
         certain = self._certainly_infeasible(params, w0, lam, fit_time_s, t_start)
         if certain is not None:
             return certain
         if self.solver_name == "sqp":
-            res = self._solver.solve(params, w0, lam)
+            res = self._solver.solve(params, w0, lam, max_time_s=max_time_s)
             solve_time_s = res.solve_time_s
             warm = None
             if lam is not None and res.status in RETRY_COLD:

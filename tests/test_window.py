@@ -237,6 +237,20 @@ def test_a_full_lap_replan_solves_the_window_around_a_local_change_first(
     assert adopted.status == "optimal" and "window_first" not in adopted.stats
 
 
+def test_the_window_first_and_the_full_lap_share_a_deadline(planned) -> None:
+    ipopt, first, patch, _ = planned
+    sqp = Planner(ipopt.track, "devbot", 1.0, solver_options={"max_time_s": 1e-9}, fallback=False)
+    _back_to(sqp, first)
+    own = sqp.replan(None)  # optimal at its start: the deadline is checked before a QP
+    assert own.status == "optimal" and own.iterations == 0
+    sol = sqp.replan(patch)
+    info = sol.stats["window_first"]
+    assert info["status"] == "max_iterations" and info["iterations"] == 0
+    # the full lap got what the window left of the deadline: nothing
+    assert sol.status == "max_iterations" and sol.iterations == 0
+    assert sqp.last is own  # a replan cut short does not become the plan
+
+
 def test_total_time_counts_the_finished_solution(planned, monkeypatch) -> None:
     """``total_time_s`` runs to the returned Solution, including its evaluation of
     the lap (made slow here), for a full-lap and a windowed replan."""

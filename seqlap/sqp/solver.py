@@ -493,14 +493,19 @@ class SQPSolver:
         params: np.ndarray,
         w0: np.ndarray,
         lam_g0: np.ndarray | None = None,
+        *,
+        max_time_s: float | None = None,
     ) -> SQPResult:
         """Solve for stage parameters ``params`` (N, n_p) from the scaled ``w0``.
 
         ``lam_g0`` (n_g,) warm-starts the multipliers (e.g. from a previous solve),
         and seeds the first QP's active set when the QP layer holds none
-        (:meth:`seqlap.sqp.active_set.ActiveSetQP.seed`).
+        (:meth:`seqlap.sqp.active_set.ActiveSetQP.seed`).  ``max_time_s`` [s]
+        bounds this solve's wall time in place of ``options.max_time_s`` (what is
+        left of a deadline that an earlier solve used part of).
         """
         opt = self.options
+        time_limit_s = opt.max_time_s if max_time_s is None else float(max_time_s)
         nlp, lin_ = self.nlp, self.lin
         n, na, ngs = nlp.n_intervals, lin_.na, nlp.n_g_stage
         t_start = time.perf_counter()
@@ -551,7 +556,7 @@ class SQPSolver:
             if near is not None and it - near[0] >= ACCEPTABLE_STALL_ITER:
                 break  # ends acceptable (_final_status)
             if it == opt.max_iter or (
-                opt.max_time_s is not None and time.perf_counter() - t_start >= opt.max_time_s
+                time_limit_s is not None and time.perf_counter() - t_start >= time_limit_s
             ):
                 break
             # ---- QP
