@@ -67,6 +67,7 @@ from seqlap.friction import (
 )
 from seqlap.guess import initial_guess
 from seqlap.model import build_model
+from seqlap.planner import WINDOW_FIRST_MIN_VIOLATION
 from seqlap.sqp.solver import SQPOptions, SQPSolver
 from seqlap.track import Track
 from seqlap.vehicle import load_vehicle
@@ -272,7 +273,8 @@ def replan_rows(
                 # the stitched plan (from the plan itself if the window fails)
                 params = prob.params(before.patched(update))
                 changed = changed_intervals(params, p0)
-                if not np.any(s.interval_violation(start.w, params)[changed] > 1e-6):
+                viol = s.interval_violation(start.w, params)[changed]
+                if not np.any(viol > WINDOW_FIRST_MIN_VIOLATION):
                     return s.solve(params, start.w, start.lam_g), None
                 w0, lam0 = win.start(start.w, start.lam_g)
                 rw = s_win.solve(win.params(params), w0, lam0)

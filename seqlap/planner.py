@@ -51,6 +51,18 @@ CONVERGED = ("optimal", "acceptable")
 #: above a cold IPOPT solve.  ``max_iterations`` is not among them: it is also how a
 #: solve ends at the caller's ``max_time_s``, which a second solve would overrun.
 RETRY_COLD = ("infeasible", "failed")
+#: Smallest violation of the new rows by the plan (NLP units, on the intervals whose
+#: friction changed) for which a warm full-lap replan solves the window around the
+#: change first (``Planner(window_first=True)``).  Every friction change breaks the
+#: plan's rows a little (the lateral tyre force scales with mu, and the fit's
+#: Gaussians reach beyond a patch), and a plan within this (an f-step's iterate cap,
+#: ``SQPOptions.max_violation_f_step``) is a start the full lap finishes in a step
+#: or two.  Measured on the 50 random Berlin circles of
+#: ``benchmarks/random_updates.py``: the plans broke the new rows by 7e-4 to 0.86;
+#: the seven updates below 1e-2 took the full lap 1-2 iterations from the plan
+#: (0.09-0.19 s), and the window first 0.10-0.57 s; above it the window first was
+#: the faster in 39 of 43 (e.g. 0.70 s against 1.79 s, 0.86 s against 2.28 s).
+WINDOW_FIRST_MIN_VIOLATION = 1e-2
 #: NLP solvers by name: the SQP of :mod:`seqlap.sqp` and the IPOPT reference.
 SOLVERS = ("sqp", "ipopt")
 #: QP back ends of the SQP by name.
@@ -201,20 +213,19 @@ class Planner:
             the warm solve's status, iterations and time, and ``solve_time_s``
             counts both.
         window_first: with ``solver="sqp"``, a warm full-lap replan after a local
-            update that the plan no longer meets (it asks for more grip than the
-            new map gives) first replans the automatic window around the change
-            (as ``replan(..., window="auto")``) and then the full lap from the
-            stitched plan: the window restores feasibility where the change is,
-            and the full lap only has to carry the change's effect along the lap.
-            ``stats["window_first"]`` then holds the window, its status, iterations
-            and time (counted in ``solve_time_s``; the solution's ``iterations``
-            are the full lap's).  A window that does not converge leaves the full
-            lap to start from the plan.  With ``max_time_s`` in ``solver_options``
-            the window and the full lap share it: the full lap gets what the window
-            left.  Measured on Berlin, 50 random circles in
-            a row (``benchmarks/random_updates.py``, the same run): median 0.40 s
-            against 0.55 s, p90 0.77 s against 1.42 s, max 1.18 s against 2.28 s;
-            see ``docs/HISTORY.md`` (stop 30).
+            update that the plan no longer meets (its rows on the changed intervals
+            broken by more than ``WINDOW_FIRST_MIN_VIOLATION``) first replans the
+            automatic window around the change (as ``replan(..., window="auto")``)
+            and then the full lap from the stitched plan: the window restores
+            feasibility where the change is, and the full lap only has to carry
+            the change's effect along the lap.  ``stats["window_first"]`` then
+            holds the window, its status, iterations and time (counted in
+            ``solve_time_s``; the solution's ``iterations`` are the full lap's).
+            A window that does not converge leaves the full lap to start from the
+            plan.  With ``max_time_s`` in ``solver_options`` the window and the
+            full lap share it: the full lap gets what the window left.  Measured
+            on 50 random Berlin circles in a row (``benchmarks/random_updates.py``):
+            see the README's *Results* and ``docs/HISTORY.md`` (stop 30).
     """
 
     def __init__(
@@ -565,9 +576,8 @@ class Planner:
         friction's rows there.  None (the full lap at once) without
         ``window_first``, with IPOPT, after :meth:`adopt` (the plan's friction is
         not known), when nothing changed or the change spans too much of the lap,
-        and when the plan still meets the new rows (a friction increase, or a
-        patch the line does not use at its limit: the plan is a good start as it
-        is)."""
+        and when the plan breaks the new rows by at most
+        ``WINDOW_FIRST_MIN_VIOLATION`` (it is a good start as it is)."""
         from seqlap.window import window_around
 
         if not self.window_first or self.solver_name != "sqp":
@@ -579,8 +589,7 @@ class Planner:
         if span is None:
             return None
         viol = self._solver.interval_violation(self._last.w, params)
-        tol = max(PRIMAL_TOL, self._last.max_violation)
-        return span if np.any(viol[changed] > tol) else None
+        return span if np.any(viol[changed] > WINDOW_FIRST_MIN_VIOLATION) else None
 
     def _changed_intervals(self, params: np.ndarray) -> np.ndarray | None:
         """(N,) mask of the intervals whose friction parameters in ``params`` (N, n_p)

@@ -11,7 +11,7 @@ import pytest
 
 from seqlap.errors import InputError
 from seqlap.friction import CirclePatch, FrictionMap
-from seqlap.planner import Planner, _circular_runs
+from seqlap.planner import WINDOW_FIRST_MIN_VIOLATION, Planner, _circular_runs
 from seqlap.track import Track
 from seqlap.window import make_window, window_around
 
@@ -220,14 +220,16 @@ def test_a_full_lap_replan_solves_the_window_around_a_local_change_first(
     assert sol.lap_time_s == pytest.approx(at_once.lap_time_s, abs=1e-3)
     assert sol.solve_time_s > info["solve_time_s"] > 0.0
     assert staged.last is sol
-    # where the plan meets the new rows, the full lap at once: the rule's violation
-    # is the lap's (0 at the plan for its own map, beyond the tolerance after the patch)
+    # where the plan nearly meets the new rows, the full lap at once: the rule's
+    # violation is the lap's (0 at the plan for its own map, beyond the threshold
+    # after the patch)
     solver = staged._solver
     viol = solver.interval_violation(sol.w, staged._params)
     assert viol.shape == (staged.nlp.n_intervals,) and viol.max() <= 1e-6
     patched = staged.nlp.fit_friction(track, staged.friction.patched(tuple(patch)), staged.basis)
-    assert solver.interval_violation(first.w, patched[0]).max() > 1e-6
-    monkeypatch.setattr(solver, "interval_violation", lambda w, p: np.zeros(len(p)))
+    assert solver.interval_violation(first.w, patched[0]).max() > WINDOW_FIRST_MIN_VIOLATION
+    below = np.full(staged.nlp.n_intervals, WINDOW_FIRST_MIN_VIOLATION)
+    monkeypatch.setattr(solver, "interval_violation", lambda w, p: below)
     again = staged.replan([CirclePatch(patch[0].x_m, patch[0].y_m, 25.0, 0.5)])
     assert again.status == "optimal" and "window_first" not in again.stats
     monkeypatch.undo()
