@@ -5,9 +5,12 @@ were written to check the planner where the shared scenarios do not reach: a wet
 circle at the tightest corner of five other circuits, a circle over the start line,
 a polygon across the track together with a small change of every mu, and a patch on
 a friction map.  For each scenario the SQP plans the first friction cold (default
-settings, ds = 3 m), then replans the update on the full lap and, from the same
-plan, with ``window="auto"``; ``--cold-check`` also solves the updated problem cold
-with IPOPT (minutes per long circuit) and prints the laps' differences to it.
+settings, ds = 3 m), then replans the update on the full lap (the planner's
+default: the window around a local change first where the plan breaks the new
+rows, ``window_first``), from the same plan on the full lap from the plan itself
+(``window_first`` off), and with ``window="auto"``; ``--cold-check`` also solves
+the updated problem cold with IPOPT (minutes per long circuit) and prints the laps'
+differences to it.
 
 Prints one Markdown table row per scenario; times run from the update's arrival to
 the finished solution.  Needs ``../shared/data``.
@@ -31,6 +34,8 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 def _replan_cell(sol) -> str:
     window = sol.stats.get("window") or {}
     where = f"window {window['length_m']:.0f} m" if "length_m" in window else "full lap"
+    if "window_first" in sol.stats:
+        where += f" after {sol.stats['window_first']['iterations']} it on the window"
     time_s = sol.stats["total_time_s"]
     return f"{sol.status}, {sol.iterations} it, {time_s:.2f} s, {sol.lap_time_s:.4f} s ({where})"
 
@@ -47,10 +52,10 @@ def main() -> int:
     if args.names:
         paths = [p for p in paths if p.stem in set(args.names)]
     print(
-        "| scenario | first plan (s) | full lap | automatic window | cold IPOPT (s) "
-        "| full - cold, window - cold (s) |"
+        "| scenario | first plan (s) | full lap | full lap from the plan | automatic window "
+        "| cold IPOPT (s) | full - cold, window - cold (s) |"
     )
-    print("| --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
     for path in paths:
         sc = load_scenario(path)
         planner = Planner(sc.track_path, sc.vehicle, sc.friction)
@@ -58,6 +63,11 @@ def main() -> int:
         before = planner.friction
         full = planner.replan(list(sc.update))
         # back to the first plan with its friction known (a solve of no change)
+        planner.adopt(first)
+        planner.replan(before)
+        planner.window_first = False
+        direct = planner.replan(list(sc.update))
+        planner.window_first = True
         planner.adopt(first)
         planner.replan(before)
         auto = planner.replan(list(sc.update), window="auto")
@@ -70,7 +80,7 @@ def main() -> int:
             gaps = f"{full.lap_time_s - lap:+.4f}, {auto.lap_time_s - lap:+.4f}"
         print(
             f"| {sc.name} | {first.status}, {first.lap_time_s:.3f} | {_replan_cell(full)} "
-            f"| {_replan_cell(auto)} | {cold} | {gaps} |",
+            f"| {_replan_cell(direct)} | {_replan_cell(auto)} | {cold} | {gaps} |",
             flush=True,
         )
     return 0
