@@ -16,9 +16,10 @@ bar figure of the times.  Cases:
   window="auto")`` places (:func:`seqlap.window.window_around`: from 150 m before
   the intervals whose friction changed, at least 500 m); a change all over the lap
   (the rain onset) has none.  The ``(window first)`` rows are the full-lap replans
-  of a :class:`seqlap.Planner` (``window_first``, its default): that window
-  first where the plan violates the new rows, then the full lap from the stitched
-  plan (iterations "window+lap").
+  from the SQP's own plan of a :class:`seqlap.Planner` (``window_first``, its
+  default; not from IPOPT's plan, whose multipliers mislead it): that window first
+  where the plan breaks the new rows, then the full lap from the stitched plan
+  (iterations "window+lap").
 
 Times are medians of ``--repeats`` runs (default 3) of the same solve, measured
 back to back in one process; a replan's time runs from the update's arrival to
@@ -264,7 +265,9 @@ def replan_rows(
             lap = prob.nlp.lap_time(r.w, p1)
             row = Row(case, label, _status(r), lap, r.iterations, t, lap - ref)
             rows.append(_quality(row, prob.nlp, r.w, p1, cold.w))
-            if name not in sqp_wins:
+            if name not in sqp_wins or start is first:
+                # a planner solves no window first from IPOPT's multipliers
+                # (seqlap.planner.Planner._window_first_span says why)
                 continue
 
             def window_first(s=solver, s_win=sqp_wins[name], start=start):

@@ -295,6 +295,7 @@ class Planner:
         self._params = self._fit(self.friction)[0]
         self._last: Solution | None = None
         self._last_params: np.ndarray | None = None  # (N, n_p) the plan was made with
+        self._ipopt_duals = False  # the plan's multipliers are IPOPT's (see _accept)
         self._lock = threading.Lock()
 
     # ---- public API ------------------------------------------------------------------
@@ -306,9 +307,16 @@ class Planner:
 
     def _accept(self, friction: FrictionMap, params: np.ndarray, sol: Solution) -> None:
         """The map is the new one whatever happened; the plan only if it converged
-        (a failed replan must not become the next warm start)."""
+        (a failed replan must not become the next warm start).  The plan keeps
+        IPOPT's multipliers (``_ipopt_duals``) when IPOPT made it, and when the SQP
+        took no step from such a plan or replanned a window of it (the rest of the
+        lap is the plan's)."""
         self.friction, self._params = friction, params
         if sol.status in CONVERGED or self._last is None:
+            stitched = "length_m" in (sol.stats.get("window") or {})
+            self._ipopt_duals = sol.solver != "sqp" or (
+                self._ipopt_duals and (sol.iterations == 0 or stitched)
+            )
             self._last, self._last_params = sol, params
 
     def solve(self) -> Solution:
@@ -342,6 +350,7 @@ class Planner:
             # the friction it was made with is not known for certain: windows check
             # the whole lap outside them
             self._last, self._last_params = solution, None
+            self._ipopt_duals = solution.solver != "sqp"
             # the QP layers' active sets belong to the plans they were solved on: the
             # next replan's first QP guesses its set from the adopted multipliers
             for solver in (self._solver, *(s for _, s in self._windows.values())):
@@ -576,11 +585,21 @@ class Planner:
         friction's rows there.  None (the full lap at once) without
         ``window_first``, with IPOPT, after :meth:`adopt` (the plan's friction is
         not known), when nothing changed or the change spans too much of the lap,
-        and when the plan breaks the new rows by at most
-        ``WINDOW_FIRST_MIN_VIOLATION`` (it is a good start as it is)."""
+        when the plan breaks the new rows by at most ``WINDOW_FIRST_MIN_VIOLATION``
+        (it is a good start as it is), and when its multipliers are IPOPT's (see
+        :meth:`_accept`).  Stitched next to the window's, IPOPT's interior-point
+        multipliers misled the full lap: on Berlin (wet apex, from IPOPT's cold
+        plan made the planner's own by a replan of no change) about 700 rows with
+        multipliers of 1e-5 to 1e-4, up to 2.5e-4 from their bounds, counted as
+        active for the augmentation (:mod:`seqlap.sqp.linearise`), seven steps in a
+        row were rejected, and the full lap took 23 iterations (10 s) after the
+        window, against 6 (0.9 s) from IPOPT's plan itself.  (Counting a row as
+        active only where its distance to the bound is below its multiplier
+        mended that case, 3 iterations, but sent the oil spot's replan from
+        IPOPT's plan to a local optimum 0.67 s slower: not adopted.)"""
         from seqlap.window import window_around
 
-        if not self.window_first or self.solver_name != "sqp":
+        if not self.window_first or self.solver_name != "sqp" or self._ipopt_duals:
             return None
         changed = self._changed_intervals(params)
         if changed is None or not changed.any():

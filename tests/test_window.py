@@ -202,11 +202,11 @@ def test_a_full_lap_replan_solves_the_window_around_a_local_change_first(
 ) -> None:
     ipopt, first, patch, s_patch = planned
     track = ipopt.track
-    direct = Planner(track, "devbot", 1.0, window_first=False)
     staged = Planner(track, "devbot", 1.0)
-    for planner in (direct, staged):
-        _back_to(planner, first)
-        assert planner.replan(None).status == "optimal"  # a plan of its own (friction known)
+    own = staged.solve()
+    direct = Planner(track, "devbot", 1.0, window_first=False)
+    direct.adopt(own)
+    assert direct.replan(None).status == "optimal"  # the friction known (no change)
     at_once = direct.replan(patch)
     sol = staged.replan(patch)
     assert "window_first" not in at_once.stats
@@ -230,19 +230,29 @@ def test_a_full_lap_replan_solves_the_window_around_a_local_change_first(
     assert solver.interval_violation(first.w, patched[0]).max() > WINDOW_FIRST_MIN_VIOLATION
     below = np.full(staged.nlp.n_intervals, WINDOW_FIRST_MIN_VIOLATION)
     monkeypatch.setattr(solver, "interval_violation", lambda w, p: below)
-    again = staged.replan([CirclePatch(patch[0].x_m, patch[0].y_m, 25.0, 0.5)])
-    assert again.status == "optimal" and "window_first" not in again.stats
+    nearly = staged.replan([CirclePatch(patch[0].x_m, patch[0].y_m, 25.0, 0.5)])
+    assert nearly.status == "optimal" and "window_first" not in nearly.stats
     monkeypatch.undo()
     # an adopted plan's friction is not known: the full lap at once
     _back_to(staged, first)
     adopted = staged.replan(patch)
     assert adopted.status == "optimal" and "window_first" not in adopted.stats
+    # IPOPT's plan, its friction known after a replan of no change (no SQP step):
+    # its multipliers are still IPOPT's, the full lap at once too
+    _back_to(staged, first)
+    assert staged.replan(None).iterations == 0
+    via_ipopt = staged.replan(patch)
+    assert via_ipopt.status == "optimal" and "window_first" not in via_ipopt.stats
+    # after a full-lap SQP step the multipliers are the SQP's: a window first again
+    again = staged.replan([CirclePatch(patch[0].x_m, patch[0].y_m, 25.0, 0.45)])
+    assert again.status == "optimal" and again.stats["window_first"]["status"] == "optimal"
 
 
 def test_the_window_first_and_the_full_lap_share_a_deadline(planned) -> None:
-    ipopt, first, patch, _ = planned
+    ipopt, _, patch, _ = planned
+    plan = Planner(ipopt.track, "devbot", 1.0).solve()
     sqp = Planner(ipopt.track, "devbot", 1.0, solver_options={"max_time_s": 1e-9}, fallback=False)
-    _back_to(sqp, first)
+    sqp.adopt(plan)
     own = sqp.replan(None)  # optimal at its start: the deadline is checked before a QP
     assert own.status == "optimal" and own.iterations == 0
     sol = sqp.replan(patch)
