@@ -556,26 +556,26 @@ class Planner:
         span = self._window_first_span(params)
         if span is None:
             return self._run(params, last.w, last.lam_g, fit_time_s=fit_time_s, t_start=t_start)
-        first = self._run_window(params, span, fit_time_s=fit_time_s, t_start=t_start)
-        start = first if first.status in CONVERGED else last
+        windowed = self._run_window(params, span, fit_time_s=fit_time_s, t_start=t_start)
+        start = windowed if windowed.status in CONVERGED else last
         limit = self._solver.options.max_time_s
         full = self._run(
             params, start.w, start.lam_g, fit_time_s=fit_time_s, t_start=t_start,
-            max_time_s=None if limit is None else max(0.0, limit - first.solve_time_s),
+            max_time_s=None if limit is None else max(0.0, limit - windowed.solve_time_s),
         )  # fmt: skip
         info = {
             "s_start_m": span[0],
             "length_m": span[1],
-            "status": first.status,
-            "iterations": first.iterations,
-            "solve_time_s": first.solve_time_s,
+            "status": windowed.status,
+            "iterations": windowed.iterations,
+            "solve_time_s": windowed.solve_time_s,
         }
-        if "reason" in first.stats:
-            info["reason"] = first.stats["reason"]
+        if "reason" in windowed.stats:
+            info["reason"] = windowed.stats["reason"]
         return replace(
             full,
             stats={**full.stats, "window_first": info},
-            solve_time_s=full.solve_time_s + first.solve_time_s,
+            solve_time_s=full.solve_time_s + windowed.solve_time_s,
         )
 
     def _window_first_span(self, params: np.ndarray) -> tuple[float, float] | None:
