@@ -161,6 +161,27 @@ def test_replan_scenario(tmp_path: Path) -> None:
     assert auto["lap_time_s"] == pytest.approx(second["lap_time_s"], abs=0.05)
 
 
+def test_an_sqp_replan_goes_through_the_window_first_unless_told(tmp_path: Path) -> None:
+    x, y, _, _ = _example_points()
+    k = len(x) // 3
+    wet = {"circle": [float(x[k]), float(y[k]), 25.0], "mu": 0.6}
+    path = _example_scenario(tmp_path, 1.0, [wet], name="example_wet_patch")
+    replans = {}
+    for flags in ([], ["--no-window-first"]):
+        summary_path = tmp_path / f"replan{len(flags)}.json"
+        argv = ["replan", str(path), "--ds", "10", "--quiet", "--summary", str(summary_path)]
+        assert main([*argv, *flags]) == 0
+        replans[bool(flags)] = json.loads(summary_path.read_text())["replan"]
+    staged, direct = replans[False], replans[True]
+    assert staged["status"] == direct["status"] == "optimal"
+    first = staged["window_first"]
+    assert first["status"] == "optimal" and first["iterations"] > 0
+    assert first["length_m"] >= 500.0
+    assert 0.0 < first["solve_time_s"] < staged["optimiser_time_s"]
+    assert "window_first" not in direct
+    assert staged["lap_time_s"] == pytest.approx(direct["lap_time_s"], abs=1e-3)
+
+
 @pytest.mark.parametrize("window", [["everywhere"], ["100"], ["100", "a"], ["1", "2", "3"]])
 def test_a_bad_window_option_is_one_line_and_exit_2(window, capsys) -> None:
     # checked before the scenario is read
