@@ -376,10 +376,10 @@ def test_a_warm_replan_that_ends_infeasible_is_solved_again_from_the_guess(
     real = sqp._solver.solve
     warm_starts = []
 
-    def led_astray(params, w0, lam_g0=None):
+    def led_astray(params, w0, lam_g0=None, **limits):
         """The real solve; a warm one reported as ending ``warm_status`` (as on
         generated circuit 19, where the plan led the SQP into a spin)."""
-        res = real(params, w0, lam_g0)
+        res = real(params, w0, lam_g0, **limits)
         warm_starts.append(lam_g0 is not None)
         return dataclasses.replace(res, status=warm_status) if lam_g0 is not None else res
 
