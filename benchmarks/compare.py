@@ -276,7 +276,7 @@ def replan_rows(
                 # the stitched plan (from the plan itself if the window fails)
                 params = prob.params(before.patched(update))
                 changed = changed_intervals(params, p0)
-                viol = s.interval_violation(start.w, params)[changed]
+                viol = prob.nlp.interval_violation(start.w, params)[changed]
                 if not np.any(viol > WINDOW_FIRST_MIN_VIOLATION):
                     return s.solve(params, start.w, start.lam_g), None
                 w0, lam0 = win.start(start.w, start.lam_g)

@@ -543,6 +543,12 @@ class CollocationNLP:
         """Largest violation of the constraint rows and of the variable bounds."""
         return self.evaluate(w, params)["violation"]
 
+    def interval_violation(self, w: np.ndarray, params: np.ndarray) -> np.ndarray:
+        """(N,) largest violation of each interval's rows, in the rows' units, at the
+        scaled ``w`` (n_w,) with stage parameters ``params`` (N, n_p)."""
+        viol = self.evaluate(w, params)["row_violation"]
+        return viol.reshape(self.n_intervals, self.n_g_stage).max(axis=1)
+
 
 def _dm_from_scipy(a: sp.spmatrix) -> ca.DM:
     """CasADi DM with the sparsity and values of a scipy sparse matrix."""

@@ -607,7 +607,7 @@ class Planner:
         span = window_around(changed, self.nlp.ds_m)
         if span is None:
             return None
-        viol = self._solver.interval_violation(self._last.w, params)
+        viol = self.nlp.interval_violation(self._last.w, params)
         return span if np.any(viol[changed] > WINDOW_FIRST_MIN_VIOLATION) else None
 
     def _changed_intervals(self, params: np.ndarray) -> np.ndarray | None:

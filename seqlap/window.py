@@ -161,9 +161,7 @@ class Window:
         friction update reaches beyond the window and the plan now asks for more
         grip than there is, the stitched lap would violate the new rows there.
         """
-        full = self.full
-        viol = full.evaluate(w_full, full_params)["row_violation"]
-        per_interval = viol.reshape(full.n_intervals, full.n_g_stage).max(axis=1)
+        per_interval = self.full.interval_violation(w_full, full_params)
         per_interval[self.blocks[: self.m]] = 0.0
         return per_interval
 

@@ -223,13 +223,13 @@ def test_a_full_lap_replan_solves_the_window_around_a_local_change_first(
     # where the plan nearly meets the new rows, the full lap at once: the rule's
     # violation is the lap's (0 at the plan for its own map, beyond the threshold
     # after the patch)
-    solver = staged._solver
-    viol = solver.interval_violation(sol.w, staged._params)
-    assert viol.shape == (staged.nlp.n_intervals,) and viol.max() <= 1e-6
-    patched = staged.nlp.fit_friction(track, staged.friction.patched(tuple(patch)), staged.basis)
-    assert solver.interval_violation(first.w, patched[0]).max() > WINDOW_FIRST_MIN_VIOLATION
-    below = np.full(staged.nlp.n_intervals, WINDOW_FIRST_MIN_VIOLATION)
-    monkeypatch.setattr(solver, "interval_violation", lambda w, p: below)
+    nlp = staged.nlp
+    viol = nlp.interval_violation(sol.w, staged._params)
+    assert viol.shape == (nlp.n_intervals,) and viol.max() <= 1e-6
+    patched = nlp.fit_friction(track, staged.friction.patched(tuple(patch)), staged.basis)
+    assert nlp.interval_violation(first.w, patched[0]).max() > WINDOW_FIRST_MIN_VIOLATION
+    below = np.full(nlp.n_intervals, WINDOW_FIRST_MIN_VIOLATION)
+    monkeypatch.setattr(nlp, "interval_violation", lambda w, p: below)
     nearly = staged.replan([CirclePatch(patch[0].x_m, patch[0].y_m, 25.0, 0.5)])
     assert nearly.status == "optimal" and "window_first" not in nearly.stats
     monkeypatch.undo()

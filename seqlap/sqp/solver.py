@@ -417,12 +417,6 @@ class SQPSolver:
             layer = getattr(layer, "inner", None) or getattr(layer, "first", None)
         return stats
 
-    def interval_violation(self, w: np.ndarray, params: np.ndarray) -> np.ndarray:
-        """(N,) largest violation of each interval's rows, in the NLP's units, at the
-        scaled ``w`` (n_w,) with stage parameters ``params`` (N, n_p)."""
-        _, g = self._values_at(np.asarray(w, dtype=float), np.asarray(params, dtype=float))
-        return row_violation(self.nlp, g).max(axis=1)
-
     def _values_at(self, w: np.ndarray, P: np.ndarray) -> tuple[float, np.ndarray]:
         """Objective and rows (N, n_gs) at w."""
         nlp = self.nlp
