@@ -16,10 +16,12 @@ bar figure of the times.  Cases:
   window="auto")`` places (:func:`seqlap.window.window_around`: from 150 m before
   the intervals whose friction changed, at least 500 m); a change all over the lap
   (the rain onset) has none.  The ``(window first)`` rows are the full-lap replans
-  from the SQP's own plan of a :class:`seqlap.Planner` (``window_first``, its
-  default; not from IPOPT's plan, whose multipliers mislead it): that window first
-  where the plan breaks the new rows, then the full lap from the stitched plan
-  (iterations "window+lap").
+  of a :class:`seqlap.Planner` from its own plan (``Planner.replan(update)`` with
+  ``window_first``, its default; not from IPOPT's plan, whose multipliers mislead
+  it): the window first where the plan breaks the new rows, then the full lap from
+  the stitched plan (iterations "window+lap").  The SQP's own plans are that
+  planner's cold solves (``Planner(..., qp=name, fallback=False)`` on the same
+  track, vehicle and grid).
 
 Times are medians of ``--repeats`` runs (default 3) of the same solve, measured
 back to back in one process; a replan's time runs from the update's arrival to
@@ -35,7 +37,8 @@ multipliers, as after :meth:`seqlap.Planner.adopt` of a plan solved elsewhere.
 problem, meant to leave the plan's active set in the layer; but that solve was
 optimal at once, solved no QP, and left the answer of the previous repeat there.)
 The window's solver is built before the runs (a :class:`seqlap.Planner` builds it
-on a window's first use, which costs a few tenths of a second more once).
+on a window's first use, which costs a few tenths of a second more once; the
+``(window first)`` rows run once untimed for it).
 
 ``--quick`` runs the built-in example circuit at ds = 10 m with one repeat, in
 about two minutes: a smoke test of the whole pipeline, not the benchmark.
@@ -68,7 +71,7 @@ from seqlap.friction import (
 )
 from seqlap.guess import initial_guess
 from seqlap.model import build_model
-from seqlap.planner import WINDOW_FIRST_MIN_VIOLATION
+from seqlap.planner import Planner
 from seqlap.sqp.solver import SQPOptions, SQPSolver
 from seqlap.track import Track
 from seqlap.vehicle import load_vehicle
@@ -97,8 +100,10 @@ class Row:
 def _status(r) -> str:
     """A result's status; an SQP result's with the QPs its back end left to the rescue
     back end (``SQPOptions.qp_rescue``): the SQP's own result, but not its back
-    end's alone.  (IPOPT's results have no QP layer.)"""
-    n = getattr(r, "qp_layer", {}).get("rescued", 0)
+    end's alone.  (IPOPT's results have no QP layer; a planner's Solution holds it
+    in its stats.)"""
+    layer = getattr(r, "qp_layer", None) or getattr(r, "stats", {}).get("qp_layer") or {}
+    n = layer.get("rescued", 0)
     return f"{r.status} ({n} QPs rescued)" if n else r.status
 
 
@@ -110,11 +115,13 @@ def _quality(row: Row, nlp, w, params, w_ref) -> Row:
 
 
 class Problem:
-    """One NLP (track, vehicle, ds) with its solvers, built once."""
+    """One NLP (track, vehicle, ds) with its solvers, built once; and a
+    :class:`seqlap.Planner` per SQP back end on the same problem, built on first use."""
 
     def __init__(self, track: Track, vehicle: str, backends: tuple[str, ...], sqp_iter: int):
         self.track = track
         self.vehicle = load_vehicle(vehicle)
+        self._planners: dict[str, Planner] = {}
         self.basis = FrictionBasis()
         model = build_model(self.vehicle, "double_track", "extended")
         self.nlp = build_nlp(track, model, self.basis.kind, self.basis.n_coeffs)
@@ -126,6 +133,15 @@ class Problem:
 
     def params(self, friction: FrictionMap) -> np.ndarray:
         return self.nlp.fit_friction(self.track, friction, self.basis)[0]
+
+    def planner(self, qp: str) -> Planner:
+        """The planner of back end ``qp`` (its failures show: no IPOPT fallback)."""
+        if qp not in self._planners:
+            self._planners[qp] = Planner(
+                self.track, self.vehicle, qp=qp, basis=self.basis, fallback=False,
+                solver_options={"max_iter": self.sqp_iter},
+            )  # fmt: skip
+        return self._planners[qp]
 
 
 def _median_run(fn, repeats: int, setup=None) -> tuple[Any, float]:
@@ -195,12 +211,12 @@ def replan_rows(
     lap = prob.nlp.lap_time(res.w, p1)
     row = Row(case, "ipopt-warm", res.status, lap, res.iterations, t, lap - ref)
     rows.append(_quality(row, prob.nlp, res.w, p1, cold.w))
-    # the SQP's own cold plans of the first friction (the 'own plan' rows)
-    owns = {name: s.solve(p0, initial_guess(prob.nlp, p0)) for name, s in prob.sqp.items()}
+    # the SQP's own cold plans of the first friction (the 'own plan' rows), by the
+    # planners that replan from them in the '(window first)' rows
+    owns = {name: prob.planner(name).replan(before, cold=True) for name in prob.sqp}
     # the window a planner places itself (Planner.replan(..., window="auto")); none
     # for a change all over the lap
     span = window_around(changed_intervals(p1, p0), prob.nlp.ds_m)
-    sqp_wins: dict[str, SQPSolver] = {}  # the window's SQP solver of each back end
     if span is not None:
         win = make_window(prob.nlp, *span)
         lam_x = np.asarray(first.lam_x).reshape(prob.nlp.n_intervals, prob.nlp.n_blk)
@@ -216,7 +232,6 @@ def replan_rows(
         }
         for name in prob.sqp:
             sqp_win = SQPSolver(win.nlp, SQPOptions(qp=name, max_iter=prob.sqp_iter))
-            sqp_wins[name] = sqp_win
 
             def window_before(s=sqp_win):
                 # an empty active-set layer: the first QP's set is guessed from the
@@ -265,36 +280,29 @@ def replan_rows(
             lap = prob.nlp.lap_time(r.w, p1)
             row = Row(case, label, _status(r), lap, r.iterations, t, lap - ref)
             rows.append(_quality(row, prob.nlp, r.w, p1, cold.w))
-            if name not in sqp_wins or start is first:
+            if start is first or span is None:
                 # a planner solves no window first from IPOPT's multipliers
-                # (seqlap.planner.Planner._window_first_span says why)
+                # (seqlap.planner.Planner._window_first_span says why), nor for a
+                # change all over the lap
                 continue
+            planner = prob.planner(name)
 
-            def window_first(s=solver, s_win=sqp_wins[name], start=start):
-                # as Planner(window_first=True): the window around the change first
-                # where the plan violates the new rows there, then the full lap from
-                # the stitched plan (from the plan itself if the window fails)
-                params = prob.params(before.patched(update))
-                changed = changed_intervals(params, p0)
-                viol = prob.nlp.interval_violation(start.w, params)[changed]
-                if not np.any(viol > WINDOW_FIRST_MIN_VIOLATION):
-                    return s.solve(params, start.w, start.lam_g), None
-                w0, lam0 = win.start(start.w, start.lam_g)
-                rw = s_win.solve(win.params(params), w0, lam0)
-                w, lam = start.w, start.lam_g
-                if rw.status in ("optimal", "acceptable"):
-                    w, lam = win.stitch(start.w, start.lam_g, rw.w, rw.lam_g)
-                return s.solve(params, w, lam), rw
+            def window_first(planner=planner):
+                return planner.replan(list(update))
 
-            def window_first_before(s=solver, s_win=sqp_wins[name]):
-                s.forget_active_set()
-                s_win.forget_active_set()
+            def window_first_before(planner=planner, start=start):
+                # the planner's plan is its own of the first friction, the active
+                # sets forgotten (Planner.adopt), as for the rows above
+                planner.adopt(start)
+                planner.replan(before)
 
-            (r, rw), t = _median_run(
-                window_first, repeats, setup=lambda then=window_first_before: fitted_before(then)
-            )
+            # once untimed: the planner builds the window's solver on its first use
+            window_first_before()
+            window_first()
+            r, t = _median_run(window_first, repeats, setup=window_first_before)
             lap = prob.nlp.lap_time(r.w, p1)
-            its = f"{rw.iterations}+{r.iterations}" if rw is not None else r.iterations
+            rw = r.stats.get("window_first")
+            its = f"{rw['iterations']}+{r.iterations}" if rw is not None else r.iterations
             row = Row(case, f"{label} (window first)", _status(r), lap, its, t, lap - ref)
             rows.append(_quality(row, prob.nlp, r.w, p1, cold.w))
     return rows
