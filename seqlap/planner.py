@@ -516,15 +516,8 @@ class Planner:
     def _run_auto_window(self, params, *, fit_time_s: float, t_start: float) -> Solution:
         """``replan(..., window="auto")``: a window around the intervals whose friction
         parameters differ from the plan's, or the full lap (see :meth:`replan`)."""
-        from seqlap.window import window_around
-
         last = self._last
-        changed = self._changed_intervals(params)
-        if changed is None:
-            span, why = None, "the plan's friction is not known (adopted)"
-        else:
-            span = window_around(changed, self.nlp.ds_m)
-            why = "no friction changed" if not changed.any() else "the changes span too much"
+        span, why, _ = self._auto_span(params)
         if span is None:
             sol = self._run(params, last.w, last.lam_g, fit_time_s=fit_time_s, t_start=t_start)
             return replace(sol, stats={**sol.stats, "window": {"auto": True, "full_lap": why}})
@@ -597,18 +590,29 @@ class Planner:
         active only where its distance to the bound is below its multiplier
         mended that case, 3 iterations, but sent the oil spot's replan from
         IPOPT's plan to a local optimum 0.67 s slower: not adopted.)"""
-        from seqlap.window import window_around
-
         if not self.window_first or self.solver_name != "sqp" or self._ipopt_duals:
             return None
-        changed = self._changed_intervals(params)
-        if changed is None or not changed.any():
-            return None
-        span = window_around(changed, self.nlp.ds_m)
+        span, _, changed = self._auto_span(params)
         if span is None:
             return None
         viol = self.nlp.interval_violation(self._last.w, params)
         return span if np.any(viol[changed] > WINDOW_FIRST_MIN_VIOLATION) else None
+
+    def _auto_span(
+        self, params: np.ndarray
+    ) -> tuple[tuple[float, float] | None, str, np.ndarray | None]:
+        """The automatic window (s_start_m, length_m) around the intervals whose
+        friction parameters in ``params`` differ from the plan's
+        (:func:`seqlap.window.window_around`), or None and why there is none; and
+        the (N,) mask of those intervals (None for an adopted plan)."""
+        from seqlap.window import window_around
+
+        changed = self._changed_intervals(params)
+        if changed is None:
+            return None, "the plan's friction is not known (adopted)", None
+        if not changed.any():
+            return None, "no friction changed", changed
+        return window_around(changed, self.nlp.ds_m), "the changes span too much", changed
 
     def _changed_intervals(self, params: np.ndarray) -> np.ndarray | None:
         """(N,) mask of the intervals whose friction parameters in ``params`` (N, n_p)
