@@ -334,3 +334,47 @@ def test_near_feasibility_the_augmentation_tries_a_larger_shift(setup) -> None:
     assert C is not None and n_neg == 0 and rho == factor * lin.rho
     # the shift on every diagonal (rho adds its J'J on the continuity rows' columns)
     assert np.isclose(Hd[:, range(na), range(na)].min(), -0.05 + shift)
+
+
+def test_a_bound_the_qp_leaves_is_not_held_by_the_augmentation(setup) -> None:
+    """rho on the diagonal of a variable at its bound vanishes while the QP keeps it
+    there; once the QP's step leaves the bound it holds the step back (rho*d against
+    the gradient), so the QP is solved again without it (where the Hessian stays
+    positive definite)."""
+    from types import SimpleNamespace
+
+    nlp = setup[0]
+    sqp = _sqp(nlp)
+    lin = sqp.lin
+    n, na, n_o = nlp.n_intervals, lin.na, lin.n_o
+    nb = nlp.n_blk
+    lb = nlp.lbw.reshape(n, nb)[:, lin.a_v]
+    ub = nlp.ubw.reshape(n, nb)[:, lin.a_v]
+    y = np.where(np.isfinite(lb) & np.isfinite(ub), 0.5 * (lb + ub), 0.0)
+    j = int(np.flatnonzero(np.isfinite(ub[0]))[0])
+    y[3, j] = ub[3, j]  # one variable at its upper bound, its gradient into it
+    g_red = np.zeros((n, na))
+    g_red[3, j] = -1.0
+    H = np.repeat(np.eye(na)[None], n, axis=0)
+    args = (H, np.zeros((n, na)), np.zeros((n, n_o, na)), np.zeros((n, n_o)))
+    lin._aug_first = 0
+    Hd, C, _, rho, _, aug = lin._augmented(*args, np.zeros((n, n_o)), y, lb, ub, g_red)
+    assert rho > 0 and aug[4][3, j] and aug[4].sum() == 1
+    assert np.isclose(Hd[3, j, j] - Hd[2, j, j], rho)  # held: rho on its diagonal
+    fake = SimpleNamespace(H=Hd, C=C, rho=rho, aug=aug, violation=np.zeros(1))
+    d = np.zeros((n, na))
+    assert sqp._without_released_bounds(fake, SimpleNamespace(z=d.ravel())) is None
+    d[3, j] = -1e-3  # the QP's step leaves the bound
+    H2, count = sqp._without_released_bounds(fake, SimpleNamespace(z=d.ravel()))
+    assert count == 1 and np.isclose(H2[3, j, j], Hd[2, j, j])
+    assert np.array_equal(
+        np.delete(H2.reshape(n, -1), 3, axis=0), np.delete(Hd.reshape(n, -1), 3, axis=0)
+    )
+    # where the variable's own curvature is negative, rho is what keeps the QP convex
+    Hn = Hd.copy()
+    Hn[3, j, j] = rho - 0.5
+    fake_n = SimpleNamespace(H=Hn, C=C, rho=rho, aug=aug, violation=np.zeros(1))
+    assert sqp._without_released_bounds(fake_n, SimpleNamespace(z=d.ravel())) is None
+    # far from feasibility the term stays (measured: the windows' iterations mixed)
+    far = SimpleNamespace(H=Hd, C=C, rho=rho, aug=aug, violation=np.ones(1))
+    assert sqp._without_released_bounds(far, SimpleNamespace(z=d.ravel())) is None

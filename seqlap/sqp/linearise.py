@@ -379,7 +379,9 @@ class Linearizer:
 
         Returns:
             (H (N, na, na), C (N, na, na) or None, q, rho, n_negative (-1 if clipped),
-            (act, Jk, Jn, bound) for :meth:`augmented_gradient`).
+            (act, Jk, Jn, bound, at_b) for :meth:`augmented_gradient` and
+            :meth:`seqlap.sqp.solver.SQPSolver._without_released_bounds`; at_b (N, na)
+            marks the variables held at a bound, with rho on their diagonal).
         """
         lo, hi = self.lo_o, self.hi_o
         bound = np.where(self.eq_o, lo, np.where(lam > 0.0, hi, lo))
@@ -418,7 +420,7 @@ class Linearizer:
                 self._aug_first = next(
                     j for j, (f_j, _) in enumerate(AUGMENT_STEPS) if f_j == factor
                 )
-                return Hd, C, q + rho * s_q, rho, 0, (act, Jk, Jn, bound)
+                return Hd, C, q + rho * s_q, rho, 0, (act, Jk, Jn, bound, at_b)
         self._aug_first = 0
         Hc, _ = _clip_eigenvalues(H, self.min_eig)
         return Hc, None, q, 0.0, -1, None
@@ -436,7 +438,7 @@ class Linearizer:
         ``g_o`` (N, n_o), e.g. a second-order correction's: the augmentation then
         vanishes on that QP's linearised active set.  ``q_exact`` replaces the
         exact model's gradient (a damped local step's)."""
-        act, Jk, Jn, bound = lin.aug
+        act, Jk, Jn, bound, _ = lin.aug
         r = np.where(act, g_o - np.where(np.isfinite(bound), bound, 0.0), 0.0)
         s_q = np.einsum("koa,ko->ka", Jk, r) + np.roll(np.einsum("koa,ko->ka", Jn, r), 1, axis=0)
         base = lin.q_exact if q_exact is None else q_exact

@@ -27,7 +27,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -36,7 +36,7 @@ from seqlap.collocation import CollocationNLP
 from seqlap.errors import SeqlapError
 from seqlap.sqp.active_set import ActiveSetQP
 from seqlap.sqp.backends import REFINE, RescuedQP, make_backend
-from seqlap.sqp.linearise import Linearizer, local_multipliers, row_violation
+from seqlap.sqp.linearise import NEAR_VIOLATION, Linearizer, local_multipliers, row_violation
 from seqlap.sqp.qp import QPStructure, sym_matvec
 
 log = logging.getLogger(__name__)
@@ -110,6 +110,9 @@ ACCEPTABLE_F_PROGRESS = 1e-10
 #: order there (the same step scaled by 0.5, 0.1, 0.01 gives ratios 0.77, 0.99,
 #: 1.00): the steps at a smaller radius are other steps, with the same ratio.
 STEADY_GROW = 3
+#: A step (scaled units) by which a variable that the augmentation held at its bound
+#: counts as moved off it by the QP (see ``SQPOptions.release_bounds``).
+RELEASED_STEP = 1e-8
 
 
 @dataclass(frozen=True)
@@ -235,6 +238,17 @@ class SQPOptions:
             ``handling_track`` 96 both; the Berlin scenarios (6, 8, 21), the 50
             random updates and the torque-vectoring replans of stop 18 the same
             iterations.
+        release_bounds: near feasibility (rows violated by at most
+            ``NEAR_VIOLATION``), when the QP's step leaves a bound at which the
+            augmentation held a variable (rho on its diagonal), solve the QP again
+            without that term; see :meth:`SQPSolver._without_released_bounds`.
+            Measured against it off, side by side (stop 31): Budapest's 30 random
+            updates (``benchmarks/random_updates.py --seed 11``) 70 full-lap
+            iterations against 93 (16 -> 3, 17 -> 10, 7 -> 4), the same laps and
+            windows; Berlin's 50 updates 78 and 239 on the windows against 79
+            and 242, the same laps; the 23 shared tracks cold 511 against 514,
+            the same laps.  Far from feasibility too, the windows' iterations
+            were mixed (Berlin: 248 against 242; one window 24 against 10).
         max_violation_l_step: largest row violation (NLP units) at the trial point
             of an l-step; the iterate itself must be within
             ``max_violation_f_step``.  The Lagrangian carries the rows'
@@ -287,6 +301,7 @@ class SQPOptions:
     max_violation_f_step: float = 1e-2
     damp_local_step: bool = True
     lagrangian_step: bool = True
+    release_bounds: bool = True
     max_violation_l_step: float = 0.1
     qp_settings: dict[str, Any] = field(default_factory=dict)
     callback: Callable[[dict[str, Any]], None] | None = None
@@ -567,6 +582,21 @@ class SQPSolver:
             res = self.backend.solve(qp, z_warm, y_warm)
             qp_iter_total += res.iterations
             timings["qp"] += res.time_s
+            H_qp, released = lin.H, 0
+            if res.status in ("solved", "inaccurate") and opt.release_bounds:
+                again = self._without_released_bounds(lin, res)
+                if again is not None:
+                    H_qp, released = again
+                    qp_r = self.structure.build(H_qp, q, lin.J_o, g_o, lb, ub, nu_o, lin.C)
+                    res_r = self.backend.solve(qp_r, res.z, res.y)
+                    qp_iter_total += res_r.iterations
+                    timings["qp"] += res_r.time_s
+                    if res_r.status in ("solved", "inaccurate"):
+                        # the record shows both solves
+                        its, t_qp = res.iterations + res_r.iterations, res.time_s + res_r.time_s
+                        qp, res = qp_r, replace(res_r, iterations=its, time_s=t_qp)
+                    else:
+                        H_qp, released = lin.H, 0
             if res.status not in ("solved", "inaccurate"):
                 record = self._record(it, lin.f, kkt, 0.0, radius, res, 0.0, "qp-" + res.status)
                 history.append(record)
@@ -632,7 +662,7 @@ class SQPSolver:
                     q2 = q
                     if lin.aug is not None:
                         q2 = lin_.augmented_gradient(lin, g_soc, q_exact).ravel() + (self.Q_aa @ wa)
-                    qp2 = self.structure.build(lin.H, q2, lin.J_o, g_soc, lb, ub, nu_o, lin.C)
+                    qp2 = self.structure.build(H_qp, q2, lin.J_o, g_soc, lb, ub, nu_o, lin.C)
                     res2 = self.backend.solve(qp2, z_j, y_j)
                     qp_iter_total += res2.iterations
                     timings["qp"] += res2.time_s
@@ -664,6 +694,7 @@ class SQPSolver:
             # rows the QP left violated (elastic): the linearisation is infeasible there
             record["elastic"] = int(np.count_nonzero(viol_lin_rows > ELASTIC_TOL))
             record["local_step"] = local_step
+            record["released"] = released
             record["accepted"] = bool(accepted)
             history.append(record)
             self._emit(record)
@@ -723,6 +754,37 @@ class SQPSolver:
             timings=timings,
             qp_layer={k: v - layer0[k] for k, v in self._layer_stats().items()},
         )
+
+    def _without_released_bounds(self, lin, res) -> tuple[np.ndarray, int] | None:
+        """The QP Hessian (N, na, na) without the augmentation of the variables that
+        it held at a bound (rho on their diagonal, ``lin.aug``) and that the QP's
+        solution ``res`` moves off that bound, and how many those are; None when
+        there are none, when the Hessian would not stay positive definite, or when
+        the iterate violates rows by more than ``NEAR_VIOLATION``.
+
+        Once the QP leaves such a bound, rho*d on the variable's diagonal is a
+        proximal term against the gradient, and holds the step back.  Found on
+        Budapest (``benchmarks/random_updates.py --seed 11``, its second update,
+        the full lap after the window first): a track-edge contact of the line had
+        to move 8 intervals earlier; each QP released the contact point by 4e-5
+        only (rho = 100 against a gradient of 4e-3), the next point back took the
+        contact, and the full lap took 16 iterations of about 1e-3, the dual error
+        travelling back one interval per iteration.  Solved again without the
+        term, 3 iterations, the same lap.
+        """
+        if lin.aug is None or float(np.max(lin.violation, initial=0.0)) > NEAR_VIOLATION:
+            return None
+        at_b = lin.aug[4]
+        d = res.z[: self.structure.n_d].reshape(at_b.shape)
+        released = at_b & (np.abs(d) > RELEASED_STEP)
+        if not released.any():
+            return None
+        H = lin.H.copy()
+        k, a = np.nonzero(released)
+        H[k, a, a] -= lin.rho
+        if not self.lin._positive_definite(H, lin.C):
+            return None
+        return H, int(k.size)
 
     def _local_share(
         self, lin, radius: float, nu_rows: np.ndarray, viol0: np.ndarray, e_max: float
