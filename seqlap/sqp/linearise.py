@@ -29,7 +29,11 @@ linearisation is:
      The continuity rows matter: the same term on the one-interval rows alone did
      not help (measured at rho = 10, 30, 100), nor did a Riccati-type
      convexification along the dynamics (the control blocks are indefinite
-     without the path constraints), so both were removed.
+     without the path constraints), so both were removed.  The term vanishes
+     only while the QP keeps the estimated active set; a variable that the QP
+     moves off its bound is held back by rho*d, so near feasibility the SQP
+     solves such a QP again without that variable's term
+     (``SQPOptions.release_bounds``).
    * ``clip``: each block's eigenvalues clipped at ``min_eig`` on its own
      (mirroring, max(|lambda|, eps), was measured slower: rate ~0.81 against ~0.67).
 
