@@ -89,6 +89,25 @@ class _NotRun:
 _NOT_RUN = _NotRun()
 
 
+@dataclass
+class _Stitched:
+    """A window's solver result ``res`` (or ``_NOT_RUN``) and the lap stitched from
+    it: primal ``w`` (n_w,), multipliers ``lam_g`` (n_g,), the Solution's ``stats``
+    so far and the window's solve time [s].  Made into a Solution only where it is
+    returned (a window first is only the full lap's start: on Berlin a Solution's
+    evaluation of the lap costs about 20 ms)."""
+
+    res: Any
+    w: np.ndarray
+    lam_g: np.ndarray
+    stats: dict[str, Any]
+    solve_time_s: float
+
+    @property
+    def status(self) -> str:
+        return self.res.status
+
+
 def _sqp_stats(res: Any) -> dict[str, Any]:
     """The Solution ``stats`` of an SQP result: KKT errors, QP iterations, per-phase
     timings, the iteration log and the active-set layer's counts."""
@@ -473,14 +492,27 @@ class Planner:
         self, params, window, *, fit_time_s: float, t_start: float, win: Any = None
     ) -> Solution:
         """Solve one window from the last plan and stitch it into the lap."""
+        st = self._stitched_window(params, window, win)
+        st.stats["fit_time_s"] = fit_time_s
+        return self._solution(
+            params, st.w, st.res, st.lam_g, st.stats, self.solver_name, self.qp_name,
+            st.solve_time_s, t_start,
+        )  # fmt: skip
+
+    def _stitched_window(self, params, window, win: Any = None) -> _Stitched:
+        """One window from the last plan, stitched into the lap; not solved (the
+        plan kept, ``stats["reason"]`` says why) when a wheel has no grip somewhere
+        or the update breaks the plan's rows outside the window."""
         last = self._last
-        certain = self._certainly_infeasible(params, last.w, last.lam_g, fit_time_s, t_start)
-        if certain is not None:
-            return certain  # the stitched lap keeps the gripless points, wherever they are
-        win, solver = self._window_solver(window, win)
-        outside = self._violated_outside(win, params, last, fit_time_s, t_start)
-        if outside is not None:
-            return outside
+        reason = self._no_grip_reason(params)
+        if reason is None:
+            win, solver = self._window_solver(window, win)
+            reason = self._outside_reason(win, params, last)
+        if reason is not None:
+            # the stitched lap keeps the gripless points, wherever they are
+            log.info("infeasible: %s", reason)
+            lam_g = np.zeros(self.nlp.n_g) if last.lam_g is None else last.lam_g
+            return _Stitched(_NOT_RUN, last.w, lam_g, {"reason": reason}, 0.0)
         p_win = win.params(params)
         w0, lam0 = win.start(last.w, last.lam_g)
         if self.solver_name == "sqp":
@@ -502,16 +534,8 @@ class Planner:
                 lam_x_new = lam_x_new.ravel()
             stats["lam_x"] = lam_x_new
         w, lam_g = win.stitch(last.w, last.lam_g, res.w, res.lam_g)
-        stats.update(
-            {
-                "fit_time_s": fit_time_s,
-                "window": {"s_start_m": win.s_start_m, "length_m": win.length_m, "m": win.m},
-            }
-        )
-        return self._solution(
-            params, w, res, lam_g, stats, self.solver_name, self.qp_name, res.solve_time_s,
-            t_start,
-        )  # fmt: skip
+        stats["window"] = {"s_start_m": win.s_start_m, "length_m": win.length_m, "m": win.m}
+        return _Stitched(res, w, lam_g, stats, res.solve_time_s)
 
     def _run_auto_window(self, params, *, fit_time_s: float, t_start: float) -> Solution:
         """``replan(..., window="auto")``: a window around the intervals whose friction
@@ -549,7 +573,7 @@ class Planner:
         span = self._window_first_span(params)
         if span is None:
             return self._run(params, last.w, last.lam_g, fit_time_s=fit_time_s, t_start=t_start)
-        windowed = self._run_window(params, span, fit_time_s=fit_time_s, t_start=t_start)
+        windowed = self._stitched_window(params, span)
         start = windowed if windowed.status in CONVERGED else last
         limit = self._solver.options.max_time_s
         full = self._run(
@@ -560,7 +584,7 @@ class Planner:
             "s_start_m": span[0],
             "length_m": span[1],
             "status": windowed.status,
-            "iterations": windowed.iterations,
+            "iterations": windowed.res.iterations,
             "solve_time_s": windowed.solve_time_s,
         }
         if "reason" in windowed.stats:
@@ -624,14 +648,11 @@ class Planner:
             return None
         return changed_intervals(params, self._last_params)
 
-    def _violated_outside(
-        self, win, params, last: Solution, fit_time_s: float, t_start: float
-    ) -> Solution | None:
-        """An ``infeasible`` Solution at the plan ``last`` when the new friction makes
-        it violate rows outside the window ``win`` (which a window replan keeps as
-        they are), else None; no solver is run then, and ``stats["reason"]`` says
-        where and what to do.  A violation counts when it exceeds both the
-        solver's primal tolerance and the plan's own largest violation.  Only
+    def _outside_reason(self, win, params, last: Solution) -> str | None:
+        """Why the window ``win`` is not solved, where and what to do, when the new
+        friction makes the plan ``last`` violate rows outside it (which a window
+        replan keeps as they are), else None.  A violation counts when it exceeds
+        both the solver's primal tolerance and the plan's own largest violation.  Only
         intervals whose friction parameters differ from the plan's are evaluated
         (none, for an update inside the window: the lap's rows cost 13 ms on Berlin)."""
         changed = self._changed_intervals(params)
@@ -652,31 +673,26 @@ class Planner:
             for a, b in runs[:3]
         )
         more = f" and {len(runs) - 3} more stretch(es)" if len(runs) > 3 else ""
-        reason = (
+        return (
             f"the friction update reaches outside the window (s = {win.s_start_m:.1f} m "
             f"over {win.length_m:.1f} m): the current plan, which a window replan keeps "
             "there, no longer satisfies the rows that friction enters (tyre forces, Kamm "
             f"circles) on {bad.size} interval(s) at {where}{more} (largest violation "
             f"{viol[bad].max():.3g}); widen the window to cover them or replan the full lap"
         )
-        return self._not_run(params, last.w, last.lam_g, reason, fit_time_s, t_start)
 
-    def _certainly_infeasible(
-        self, params, w0, lam, fit_time_s: float, t_start: float
-    ) -> Solution | None:
-        """An ``infeasible`` Solution at the start ``w0`` when a wheel has no friction
-        across the whole width somewhere (:meth:`CollocationNLP.no_grip`), else None;
-        no solver is run then (none could succeed), and ``stats["reason"]`` says where."""
+    def _no_grip_reason(self, params) -> str | None:
+        """Why no solver is run (none could succeed) when a wheel has no friction
+        across the whole width somewhere (:meth:`CollocationNLP.no_grip`), else None."""
         no_grip = self.nlp.no_grip(params)
         if not no_grip:
             return None
         more = "; ..." if len(no_grip) > 3 else ""
-        reason = (
+        return (
             f"no friction across the whole width at {len(no_grip)} grid point(s) "
             f"({'; '.join(no_grip[:3])}{more}): a wheel there can transmit no force, "
             "so no solver was run"
         )
-        return self._not_run(params, w0, lam, reason, fit_time_s, t_start)
 
     def _not_run(self, params, w, lam, reason: str, fit_time_s: float, t_start: float) -> Solution:
         """The ``infeasible`` Solution at ``w`` of a replan that no solver was run for,
@@ -701,9 +717,9 @@ class Planner:
         """The full lap from ``w0``, ``lam`` (None: cold); ``max_time_s`` bounds the
         SQP's first solve in place of its option (see :meth:`_run_warm`)."""
         solver, qp = self.solver_name, self.qp_name
-        certain = self._certainly_infeasible(params, w0, lam, fit_time_s, t_start)
-        if certain is not None:
-            return certain
+        reason = self._no_grip_reason(params)
+        if reason is not None:
+            return self._not_run(params, w0, lam, reason, fit_time_s, t_start)
         if self.solver_name == "sqp":
             res = self._solver.solve(params, w0, lam, max_time_s=max_time_s)
             solve_time_s = res.solve_time_s
