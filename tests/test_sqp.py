@@ -378,3 +378,25 @@ def test_a_bound_the_qp_leaves_is_not_held_by_the_augmentation(setup) -> None:
     # far from feasibility the term stays (measured: the windows' iterations mixed)
     far = SimpleNamespace(H=Hd, C=C, rho=rho, aug=aug, violation=np.ones(1))
     assert sqp._without_released_bounds(far, SimpleNamespace(z=d.ravel())) is None
+
+
+def test_the_solve_runs_with_one_blas_thread_and_restores_the_setting(setup) -> None:
+    from threadpoolctl import threadpool_info
+
+    nlp, _, _, ref0, params1, _ = setup
+
+    def blas_threads() -> set[int]:
+        return {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+
+    before = blas_threads()
+    seen: list[set[int]] = []
+    res = _sqp(nlp, max_iter=2, callback=lambda record: seen.append(blas_threads())).solve(
+        params1, ref0.w, ref0.lam_g
+    )
+    assert res.iterations >= 1 and seen and all(s == {1} for s in seen)
+    assert blas_threads() == before
+    seen.clear()
+    _sqp(nlp, max_iter=1, blas_threads=None, callback=lambda r: seen.append(blas_threads())).solve(
+        params1, ref0.w, ref0.lam_g
+    )
+    assert seen and all(s == before for s in seen)

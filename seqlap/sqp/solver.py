@@ -31,6 +31,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
+from threadpoolctl import ThreadpoolController
 
 from seqlap.collocation import CollocationNLP
 from seqlap.errors import SeqlapError
@@ -238,6 +239,18 @@ class SQPOptions:
             ``handling_track`` 96 both; the Berlin scenarios (6, 8, 21), the 50
             random updates and the torque-vectoring replans of stop 18 the same
             iterations.
+        blas_threads: BLAS threads (numpy's and scipy's OpenBLAS) while the solve runs
+            (``threadpoolctl``; None leaves them as they are).  The limit holds for
+            the whole process during the solve, and the setting before it is put
+            back after.  1 against OpenBLAS's default (one per core), side by side
+            in one process on the Berlin scenarios through the window first (stop
+            31): on a quiet 2-core machine 0.94x, 0.98x and 1.03x the time (wet
+            apex, oil spot, rain onset: noise); with a numpy job on the other
+            core 0.83x, 1.02x and 0.82x.  The numpy work of a linearisation is
+            small batched operations, which a second thread slows down when the
+            other core is busy (measured with a job there: the batched solve of
+            776 15 x 15 systems 6.2 ms against 8.0 ms, a dot product of 18,000
+            elements 15 us against 34 us).
         release_bounds: near feasibility (rows violated by at most
             ``NEAR_VIOLATION``), when the QP's step leaves a bound at which the
             augmentation held a variable (rho on its diagonal), solve the QP again
@@ -302,6 +315,7 @@ class SQPOptions:
     damp_local_step: bool = True
     lagrangian_step: bool = True
     release_bounds: bool = True
+    blas_threads: int | None = 1
     max_violation_l_step: float = 0.1
     qp_settings: dict[str, Any] = field(default_factory=dict)
     callback: Callable[[dict[str, Any]], None] | None = None
@@ -409,6 +423,7 @@ class SQPSolver:
                 local = lambda: make_backend(self.options.qp, local_settings)  # noqa: E731
             self.backend = ActiveSetQP(self.backend, local=local)
         self._last_rho = 0.0
+        self._blas = ThreadpoolController()
         self.build_time_s = time.perf_counter() - t0
 
     def forget_active_set(self) -> None:
@@ -513,6 +528,13 @@ class SQPSolver:
         bounds this solve's wall time in place of ``options.max_time_s`` (what is
         left of a deadline that an earlier solve used part of).
         """
+        if self.options.blas_threads is None:
+            return self._solve(params, w0, lam_g0, max_time_s)
+        with self._blas.limit(limits=self.options.blas_threads, user_api="blas"):
+            return self._solve(params, w0, lam_g0, max_time_s)
+
+    def _solve(self, params, w0, lam_g0, max_time_s) -> SQPResult:
+        """:meth:`solve` within the BLAS thread limit."""
         opt = self.options
         time_limit_s = opt.max_time_s if max_time_s is None else float(max_time_s)
         nlp, lin_ = self.nlp, self.lin
