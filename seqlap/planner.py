@@ -63,6 +63,18 @@ RETRY_COLD = ("infeasible", "failed")
 #: (0.09-0.19 s), and the window first 0.10-0.57 s; above it the window first was
 #: the faster in 39 of 43 (e.g. 0.70 s against 1.79 s, 0.86 s against 2.28 s).
 WINDOW_FIRST_MIN_VIOLATION = 1e-2
+#: A window solved first whose line slides, its largest side slip |beta| above both
+#: SLIP_FACTOR times the plan's and SLIP_MIN_RAD, is not the full lap's start: the
+#: full lap starts from the plan itself.  Found on Sochi (``random_updates.py
+#: --seed 5``, update 18, a circle of mu 0.50 in a chicane): the window took the
+#: patch in a slide (beta 0.36 rad, counter-steer 0.28 rad; the plan's largest slip
+#: 0.13 rad), a line 0.44 s slower than the one the full lap from the plan finds
+#: (beta 0.13 rad), and the full lap from the window's plan stayed near it.  The
+#: same sign of a poor local optimum: the warm start led into a spin on generated
+#: circuit 19 (0.49 rad, see RETRY_COLD), and the cold SQP solve of Berlin's oil
+#: spot slides at 0.76 rad to a lap 4.9 s slower than the replans' (0.12 rad).
+SLIP_FACTOR = 2.0
+SLIP_MIN_RAD = 0.2
 #: NLP solvers by name: the SQP of :mod:`seqlap.sqp` and the IPOPT reference.
 SOLVERS = ("sqp", "ipopt")
 #: QP back ends of the SQP by name.
@@ -575,6 +587,10 @@ class Planner:
             return self._run(params, last.w, last.lam_g, fit_time_s=fit_time_s, t_start=t_start)
         windowed = self._stitched_window(params, span)
         start = windowed if windowed.status in CONVERGED else last
+        slides = self._slides(windowed.w, last.w) if start is windowed else None
+        if slides is not None:
+            log.info("%s; the full lap starts from the plan", slides)
+            windowed.stats["reason"], start = slides, last
         limit = self._solver.options.max_time_s
         full = self._run(
             params, start.w, start.lam_g, fit_time_s=fit_time_s, t_start=t_start,
@@ -593,6 +609,18 @@ class Planner:
             full,
             stats={**full.stats, "window_first": info},
             solve_time_s=full.solve_time_s + windowed.solve_time_s,
+        )
+
+    def _slides(self, w: np.ndarray, w_plan: np.ndarray) -> str | None:
+        """Why the line ``w`` is not a start for the full lap when its largest side
+        slip exceeds the plan ``w_plan``'s by SLIP_FACTOR and SLIP_MIN_RAD, else None."""
+        beta = float(np.max(np.abs(self.nlp.unpack(w)["beta"])))
+        beta_plan = float(np.max(np.abs(self.nlp.unpack(w_plan)["beta"])))
+        if beta <= max(SLIP_FACTOR * beta_plan, SLIP_MIN_RAD):
+            return None
+        return (
+            f"the window's line slides (largest side slip {beta:.2f} rad against the "
+            f"plan's {beta_plan:.2f} rad)"
         )
 
     def _window_first_span(self, params: np.ndarray) -> tuple[float, float] | None:

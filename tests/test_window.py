@@ -437,3 +437,42 @@ def test_block_one_states_are_pinned_with_block_zero(planned) -> None:
     viol = full.evaluate(first.w, params)["row_violation"].reshape(-1, ngs)
     assert np.max(viol[win.k0, cont]) <= 1e-6
     assert np.allclose(w0.reshape(win.m + 1, nb)[1, :nx], W[1, :nx])
+
+
+def test_a_window_first_whose_line_slides_leaves_the_full_lap_to_the_plan(
+    planned, monkeypatch
+) -> None:
+    import seqlap.planner as planner_module
+    from seqlap.model import STATES
+
+    ipopt, _, patch, _ = planned
+    track = ipopt.track
+    own = Planner(track, "devbot", 1.0).solve()
+    direct = Planner(track, "devbot", 1.0, window_first=False)
+    staged = Planner(track, "devbot", 1.0)
+    for p in (direct, staged):
+        p.adopt(own)
+        assert p.replan(None).status == "optimal"  # the friction known (no change)
+    at_once = direct.replan(patch)
+    # every window's line "slides": the full lap starts from the plan, as at once
+    monkeypatch.setattr(planner_module, "SLIP_FACTOR", 0.0)
+    monkeypatch.setattr(planner_module, "SLIP_MIN_RAD", 0.0)
+    sol = staged.replan(patch)
+    info = sol.stats["window_first"]
+    assert info["status"] == "optimal" and "slides" in info["reason"]
+    assert sol.status == "optimal" and sol.iterations == at_once.iterations
+    assert sol.lap_time_s == pytest.approx(at_once.lap_time_s, abs=1e-9)
+    assert sol.solve_time_s > info["solve_time_s"] > 0.0
+    monkeypatch.undo()
+    # the rule: the plan's own slip passes; a slip above twice the plan's largest and
+    # above SLIP_MIN_RAD at one interval does not
+    nlp = staged.nlp
+    assert staged._slides(own.w, own.w) is None
+    i = STATES.index("beta")
+    beta_plan = float(np.max(np.abs(own.beta_rad)))
+    assert planner_module.SLIP_FACTOR * beta_plan < planner_module.SLIP_MIN_RAD
+    blocks = nlp.blocks(own.w).copy()
+    blocks[5, i] = 1.01 * planner_module.SLIP_MIN_RAD / nlp.x_scale[i]
+    assert "slides" in staged._slides(blocks.ravel(), own.w)
+    blocks[5, i] = 0.99 * planner_module.SLIP_MIN_RAD / nlp.x_scale[i]
+    assert staged._slides(blocks.ravel(), own.w) is None
