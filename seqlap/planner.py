@@ -587,7 +587,7 @@ class Planner:
             return self._run(params, last.w, last.lam_g, fit_time_s=fit_time_s, t_start=t_start)
         windowed = self._stitched_window(params, span)
         start = windowed if windowed.status in CONVERGED else last
-        slides = self._slides(windowed.w, last.w) if start is windowed else None
+        slides = self._slides(windowed.w, last.beta_rad) if start is windowed else None
         if slides is not None:
             log.info("%s; the full lap starts from the plan", slides)
             windowed.stats["reason"], start = slides, last
@@ -611,11 +611,12 @@ class Planner:
             solve_time_s=full.solve_time_s + windowed.solve_time_s,
         )
 
-    def _slides(self, w: np.ndarray, w_plan: np.ndarray) -> str | None:
+    def _slides(self, w: np.ndarray, beta_plan_rad: np.ndarray) -> str | None:
         """Why the line ``w`` is not a start for the full lap when its largest side
-        slip exceeds the plan ``w_plan``'s by SLIP_FACTOR and SLIP_MIN_RAD, else None."""
+        slip exceeds the plan's (``beta_plan_rad`` (N,)) by SLIP_FACTOR and
+        SLIP_MIN_RAD, else None."""
         beta = float(np.max(np.abs(self.nlp.unpack(w)["beta"])))
-        beta_plan = float(np.max(np.abs(self.nlp.unpack(w_plan)["beta"])))
+        beta_plan = float(np.max(np.abs(beta_plan_rad)))
         if beta <= max(SLIP_FACTOR * beta_plan, SLIP_MIN_RAD):
             return None
         return (

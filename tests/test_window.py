@@ -467,12 +467,12 @@ def test_a_window_first_whose_line_slides_leaves_the_full_lap_to_the_plan(
     # the rule: the plan's own slip passes; a slip above twice the plan's largest and
     # above SLIP_MIN_RAD at one interval does not
     nlp = staged.nlp
-    assert staged._slides(own.w, own.w) is None
+    assert staged._slides(own.w, own.beta_rad) is None
     i = STATES.index("beta")
     beta_plan = float(np.max(np.abs(own.beta_rad)))
     assert planner_module.SLIP_FACTOR * beta_plan < planner_module.SLIP_MIN_RAD
     blocks = nlp.blocks(own.w).copy()
     blocks[5, i] = 1.01 * planner_module.SLIP_MIN_RAD / nlp.x_scale[i]
-    assert "slides" in staged._slides(blocks.ravel(), own.w)
+    assert "slides" in staged._slides(blocks.ravel(), own.beta_rad)
     blocks[5, i] = 0.99 * planner_module.SLIP_MIN_RAD / nlp.x_scale[i]
-    assert staged._slides(blocks.ravel(), own.w) is None
+    assert staged._slides(blocks.ravel(), own.beta_rad) is None

@@ -608,8 +608,8 @@ class SQPSolver:
             if res.status in ("solved", "inaccurate") and opt.release_bounds:
                 again = self._without_released_bounds(lin, res)
                 if again is not None:
-                    H_qp, released = again
-                    qp_r = self.structure.build(H_qp, q, lin.J_o, g_o, lb, ub, nu_o, lin.C)
+                    H_r, n_r = again
+                    qp_r = self.structure.build(H_r, q, lin.J_o, g_o, lb, ub, nu_o, lin.C)
                     res_r = self.backend.solve(qp_r, res.z, res.y)
                     qp_iter_total += res_r.iterations
                     timings["qp"] += res_r.time_s
@@ -617,8 +617,7 @@ class SQPSolver:
                         # the record shows both solves
                         its, t_qp = res.iterations + res_r.iterations, res.time_s + res_r.time_s
                         qp, res = qp_r, replace(res_r, iterations=its, time_s=t_qp)
-                    else:
-                        H_qp, released = lin.H, 0
+                        H_qp, released = H_r, n_r
             if res.status not in ("solved", "inaccurate"):
                 record = self._record(it, lin.f, kkt, 0.0, radius, res, 0.0, "qp-" + res.status)
                 history.append(record)
