@@ -29,7 +29,7 @@ the time reported for that update is the two together.
 With ``--window auto`` the planner places each window itself
 (``Planner.replan(..., window="auto")``: from 150 m before the intervals whose
 friction changed to at least 300 m after them) and replans the full lap when that
-window does not converge; the line says which was done.
+window does not converge or its line slides; the line says which was done.
 """
 
 from __future__ import annotations
@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     if first.status not in ("optimal", "acceptable"):
         return 1
     times, failures, fallbacks, gaps = [], 0, 0, []
-    window_failures = 0  # windows refused or infeasible, replanned on the full lap
+    windows_unused = 0  # refused, infeasible or sliding: replanned on the full lap
     for i in range(1, args.updates + 1):
         patch = random_patch(track, rng)
         window = None
@@ -146,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
         if window == "auto":
             auto = sol.stats["window"]
             if "full_lap" in auto:
-                window_failures += "attempt" in auto
+                windows_unused += "attempt" in auto
                 tried = auto.get("attempt")
                 note = f" (full lap: {auto['full_lap']}"
                 note += f", {tried['iterations']} it)" if tried else ")"
@@ -157,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
             refused = sol
             sol = planner.replan(None)
             t += float(sol.stats["total_time_s"])
-            window_failures += 1
+            windows_unused += 1
             note = f" after the window's {refused.status} ({refused.iterations} it)"
         times.append(t)
         ok = sol.status in CONVERGED
@@ -186,8 +186,8 @@ def main(argv: list[str] | None = None) -> int:
         f"\n{args.updates} updates, solver {args.solver}"
         + (f"/{args.qp}" if args.solver == "sqp" else "")
         + (
-            f", {_window_label(args.window)} ({window_failures} refused or infeasible, "
-            "then replanned on the full lap)"
+            f", {_window_label(args.window)} ({windows_unused} refused, infeasible or "
+            "sliding, then replanned on the full lap)"
             if args.window
             else ""
         )

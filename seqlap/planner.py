@@ -63,16 +63,20 @@ RETRY_COLD = ("infeasible", "failed")
 #: (0.09-0.19 s), and the window first 0.10-0.57 s; above it the window first was
 #: the faster in 39 of 43 (e.g. 0.70 s against 1.79 s, 0.86 s against 2.28 s).
 WINDOW_FIRST_MIN_VIOLATION = 1e-2
-#: A window solved first whose line slides, its largest side slip |beta| above both
-#: SLIP_FACTOR times the plan's and SLIP_MIN_RAD, is not the full lap's start: the
-#: full lap starts from the plan itself.  Found on Sochi (``random_updates.py
-#: --seed 5``, update 18, a circle of mu 0.50 in a chicane): the window took the
-#: patch in a slide (beta 0.36 rad, counter-steer 0.28 rad; the plan's largest slip
-#: 0.13 rad), a line 0.44 s slower than the one the full lap from the plan finds
-#: (beta 0.13 rad), and the full lap from the window's plan stayed near it.  The
-#: same sign of a poor local optimum: the warm start led into a spin on generated
-#: circuit 19 (0.49 rad, see RETRY_COLD), and the cold SQP solve of Berlin's oil
-#: spot slides at 0.76 rad to a lap 4.9 s slower than the replans' (0.12 rad).
+#: A window whose line slides, its largest side slip |beta| above both SLIP_FACTOR
+#: times the plan's and SLIP_MIN_RAD, is not used: solved first, it is not the full
+#: lap's start (the full lap starts from the plan itself); as an automatic window
+#: (``replan(..., window="auto")``) it gives way to the full lap from the plan.
+#: Found on Sochi (``random_updates.py --seed 5``, update 18, a circle of mu 0.50 in
+#: a chicane): the window took the patch in a slide (beta 0.36 rad, counter-steer
+#: 0.28 rad; the plan's largest slip 0.13 rad), a line 0.44 s slower than the one
+#: the full lap from the plan finds (beta 0.13 rad), and the full lap from the
+#: window's plan stayed near it.  With automatic windows that update took 0.71 s to
+#: 170.040 s before the rule and 5.1 s to 169.599 s with it (the rule fired on no
+#: other of Sochi's 30 updates, nor on any of Berlin's 50).  The same sign of a poor
+#: local optimum: the warm start led into a spin on generated circuit 19 (0.49 rad,
+#: see RETRY_COLD), and the cold SQP solve of Berlin's oil spot slides at 0.76 rad
+#: to a lap 4.9 s slower than the replans' (0.12 rad).
 SLIP_FACTOR = 2.0
 SLIP_MIN_RAD = 0.2
 #: NLP solvers by name: the SQP of :mod:`seqlap.sqp` and the IPOPT reference.
@@ -418,12 +422,14 @@ class Planner:
                 (:func:`seqlap.window.window_around`: from 150 m before them to
                 at least 300 m after, at least 500 m long) and replans the full
                 lap instead when nothing changed, when the changes span too much
-                of the lap, when the plan was adopted (its friction unknown), or
+                of the lap, when the plan was adopted (its friction unknown),
                 when the window's replan does not converge (``infeasible``: a
-                pinned end cannot be met).
+                pinned end cannot be met), or when the window's line slides
+                (its largest side slip above ``SLIP_FACTOR`` times the plan's and
+                ``SLIP_MIN_RAD``: a poor local optimum, see ``SLIP_FACTOR``).
                 ``stats["window"]`` then says what was done, and for a window
-                that did not converge, ``stats["window"]["attempt"]`` its status,
-                iterations and time (counted in ``solve_time_s``).
+                that was not used, ``stats["window"]["attempt"]`` its status,
+                iterations, time (counted in ``solve_time_s``) and reason.
 
         Returns:
             The new solution; ``stats`` holds ``fit_time_s`` and the total time from
@@ -558,7 +564,8 @@ class Planner:
             sol = self._run(params, last.w, last.lam_g, fit_time_s=fit_time_s, t_start=t_start)
             return replace(sol, stats={**sol.stats, "window": {"auto": True, "full_lap": why}})
         sol = self._run_window(params, span, fit_time_s=fit_time_s, t_start=t_start)
-        if sol.status in CONVERGED:
+        slides = self._slides(sol.w, last.beta_rad) if sol.status in CONVERGED else None
+        if sol.status in CONVERGED and slides is None:
             info = {**sol.stats["window"], "auto": True}
             return replace(sol, stats={**sol.stats, "window": info})
         attempt = {
@@ -567,11 +574,12 @@ class Planner:
             "status": sol.status,
             "iterations": sol.iterations,
             "solve_time_s": sol.solve_time_s,
-            "reason": sol.stats.get("reason"),
+            "reason": slides or sol.stats.get("reason"),
         }
-        log.info("window %s; replanning the full lap", sol.status)
+        why = slides or f"the window ended {sol.status}"
+        log.info("%s; replanning the full lap", why)
         full = self._run(params, last.w, last.lam_g, fit_time_s=fit_time_s, t_start=t_start)
-        info = {"auto": True, "full_lap": f"the window ended {sol.status}", "attempt": attempt}
+        info = {"auto": True, "full_lap": why, "attempt": attempt}
         return replace(
             full,
             stats={**full.stats, "window": info},

@@ -450,7 +450,8 @@ def test_a_window_first_whose_line_slides_leaves_the_full_lap_to_the_plan(
     own = Planner(track, "devbot", 1.0).solve()
     direct = Planner(track, "devbot", 1.0, window_first=False)
     staged = Planner(track, "devbot", 1.0)
-    for p in (direct, staged):
+    auto = Planner(track, "devbot", 1.0)
+    for p in (direct, staged, auto):
         p.adopt(own)
         assert p.replan(None).status == "optimal"  # the friction known (no change)
     at_once = direct.replan(patch)
@@ -463,6 +464,15 @@ def test_a_window_first_whose_line_slides_leaves_the_full_lap_to_the_plan(
     assert sol.status == "optimal" and sol.iterations == at_once.iterations
     assert sol.lap_time_s == pytest.approx(at_once.lap_time_s, abs=1e-9)
     assert sol.solve_time_s > info["solve_time_s"] > 0.0
+    # an automatic window that slides gives way to the full lap from the plan
+    sol = auto.replan(patch, window="auto")
+    info = sol.stats["window"]
+    assert info["auto"] and "slides" in info["full_lap"]
+    assert info["attempt"]["status"] == "optimal" and info["attempt"]["reason"] == info["full_lap"]
+    assert sol.status == "optimal" and sol.iterations == at_once.iterations
+    assert sol.lap_time_s == pytest.approx(at_once.lap_time_s, abs=1e-9)
+    assert sol.solve_time_s > info["attempt"]["solve_time_s"] > 0.0
+    assert auto.last is sol
     monkeypatch.undo()
     # the rule: the plan's own slip passes; a slip above twice the plan's largest and
     # above SLIP_MIN_RAD at one interval does not
