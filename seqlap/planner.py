@@ -75,8 +75,8 @@ WINDOW_FIRST_MIN_VIOLATION = 1e-2
 #: 170.040 s before the rule and 5.1 s to 169.599 s with it (the rule fired on no
 #: other of Sochi's 30 updates, nor on any of Berlin's 50).  The same sign of a poor
 #: local optimum: the warm start led into a spin on generated circuit 19 (0.49 rad,
-#: see RETRY_COLD), and the cold SQP solve of Berlin's oil spot slides at 0.76 rad
-#: to a lap 4.9 s slower than the replans' (0.12 rad).
+#: see RETRY_COLD), and the cold SQP solve of Berlin's oil spot ends ``infeasible``
+#: in a slide (0.76 rad; the replans' lines 0.12 rad).
 SLIP_FACTOR = 2.0
 SLIP_MIN_RAD = 0.2
 #: NLP solvers by name: the SQP of :mod:`seqlap.sqp` and the IPOPT reference.
