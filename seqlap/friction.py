@@ -452,19 +452,24 @@ def _raise_bad_line(path: Path, delimiter: str, columns: tuple[str, ...]) -> Non
     raise InputError(f"{path}: could not read it as '{what}' lines")
 
 
-def _read_tpadata(path: Path, n_rows: int) -> np.ndarray:
-    """Read a tpadata JSON ``{"row index": [mu], ...}`` into an (n_rows,) array."""
+def _read_json(path: Path, missing: str) -> Any:
+    """The parsed JSON of ``path``; an InputError naming the file (``missing`` says
+    what to do when it does not exist), the line and column of invalid JSON."""
     if not path.is_file():
-        raise InputError(f"{path}: file not found; give the tpadata JSON of the tpamap")
+        raise InputError(f"{path}: {missing}")
     try:
-        with path.open() as handle:
-            data = json.load(handle)
+        return json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise InputError(
             f"{path}, line {exc.lineno} column {exc.colno}: invalid JSON ({exc.msg})"
         ) from None
     except UnicodeDecodeError as exc:
         raise InputError(f"{path}: not a text file ({exc})") from None
+
+
+def _read_tpadata(path: Path, n_rows: int) -> np.ndarray:
+    """Read a tpadata JSON ``{"row index": [mu], ...}`` into an (n_rows,) array."""
+    data = _read_json(path, "file not found; give the tpadata JSON of the tpamap")
     if not isinstance(data, dict):
         raise InputError(
             f'{path}: expected an object {{"row index": [mu], ...}}, got {type(data).__name__}'
@@ -808,16 +813,7 @@ def load_scenario(path: str | Path) -> Scenario:
             missing or unknown key, or a bad value.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: scenario file not found")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise InputError(
-            f"{path}, line {exc.lineno} column {exc.colno}: invalid JSON ({exc.msg})"
-        ) from None
-    except UnicodeDecodeError as exc:
-        raise InputError(f"{path}: not a text file ({exc})") from None
+    data = _read_json(path, "scenario file not found")
     if not isinstance(data, dict):
         raise InputError(f"{path}: a scenario must be a JSON object, got {type(data).__name__}")
     unknown = sorted(set(data) - _SCENARIO_KEYS)
