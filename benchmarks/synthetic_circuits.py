@@ -9,7 +9,9 @@ mu = 1: the SQP (no IPOPT fallback) and IPOPT each solve it cold from the defaul
 guess, one row per circuit with both laps and their difference.  Then ``--updates``
 random circles (radius 8-40 m, mu 0.3-1.2, near the centre line) arrive one after
 the other and the SQP replans each with ``window="auto"``: one row per update.
-Writes the two tables to ``--out`` (default
+With ``--check``, IPOPT then solves the map after the last update cold, from the
+default guess, and a third table compares its lap with the replans' (the issue's
+"within 0.01 s of a cold IPOPT check").  Writes the tables to ``--out`` (default
 ``benchmarks/results/synthetic_circuits.md``).  Needs no data files.
 """
 
@@ -79,6 +81,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", default="0-7", help="e.g. 0-7 or 1,3,5 (default 0-7)")
     parser.add_argument("--updates", type=int, default=4, help="friction updates per circuit")
+    parser.add_argument(
+        "--check", action="store_true", help="cold IPOPT on each circuit's last map"
+    )
     parser.add_argument("--out", default=str(OUT))
     args = parser.parse_args(argv)
     try:
@@ -96,6 +101,10 @@ def main(argv: list[str] | None = None) -> int:
     replans = [
         "| seed | update | radius (m) | mu | status | iterations | time (s) | lap (s) | window |",
         "| --- " * 9 + "|",
+    ]
+    checks = [
+        "| seed | replans' lap (s) | cold IPOPT | IPOPT it | IPOPT lap (s) | replans - IPOPT (s) |",
+        "| --- " * 6 + "|",
     ]
     for seed in seeds:
         track = Track.from_points(*circuit(seed), ds_m=3.0, name=f"synthetic{seed}")
@@ -126,11 +135,23 @@ def main(argv: list[str] | None = None) -> int:
                 f"| {where} |"
             )
             print(replans[-1], flush=True)
+        if args.check and args.updates > 0:
+            check = Planner(track, "devbot", planner.friction, solver="ipopt").solve()
+            checks.append(
+                f"| {seed} | {sol.lap_time_s:.4f} | {check.status} | {check.iterations} "
+                f"| {check.lap_time_s:.4f} | {sol.lap_time_s - check.lap_time_s:+.4f} |"
+            )
+            print(checks[-1], flush=True)
+    flags = " --check" if args.check else ""
     text = (
         f"`python benchmarks/synthetic_circuits.py --seeds {args.seeds} --updates "
-        f"{args.updates}`\n\nCold solves:\n\n" + "\n".join(cold) + "\n\nReplans (the SQP, "
+        f"{args.updates}{flags}`\n\nCold solves:\n\n" + "\n".join(cold) + "\n\nReplans (the SQP, "
         '`window="auto"`, one update after the other):\n\n' + "\n".join(replans) + "\n"
     )
+    if len(checks) > 2:
+        text += (
+            "\nThe map after the last update, solved cold by IPOPT:\n\n" + "\n".join(checks) + "\n"
+        )
     Path(args.out).write_text(text, encoding="utf-8")
     print(f"wrote {args.out}")
     return 0

@@ -92,6 +92,10 @@ WINDOW_SOLVERS_KEPT = 8
 #: longer counts as feasible under a new friction map: the SQP's default
 #: ``tol_primal``, and the issue's bound on a solution's violation.
 PRIMAL_TOL = 1e-6
+#: Largest row violation (in the NLP's row units) of a plan adopted with the map it
+#: was solved with (``Planner.adopt(..., friction=...)``): the SQP's default
+#: ``acceptable_primal``, which an optimal or acceptable plan on that map meets.
+ADOPT_MAX_VIOLATION = 1e-5
 
 
 @dataclass(frozen=True)
@@ -362,29 +366,51 @@ class Planner:
             self._accept(self.friction, self._params, sol)
             return sol
 
-    def adopt(self, solution: Solution) -> None:
+    def adopt(self, solution: Solution, *, friction: FrictionMap | float | None = None) -> None:
         """Make ``solution`` the current plan that the next replan warm-starts from.
 
         For instance a plan solved by another Planner on the same track, vehicle,
-        model and grid (a cold IPOPT solve handed to an SQP replanner).  The
-        friction stays this planner's own: pass the map the solution was made with
-        as ``friction`` when building it.
+        model and grid: a cold IPOPT solve handed to an SQP replanner, or a cold
+        check of the current map solved on another core, taken when its lap is
+        faster (*Known limits* 7 in the README).
+
+        Args:
+            solution: the plan.
+            friction: the map (or constant mu) ``solution`` was solved with, when
+                known.  It becomes this planner's map, and later replans treat the
+                plan as their own: windows and the window first work from it.  The
+                plan must meet that map's rows (within ``ADOPT_MAX_VIOLATION``).
+                None: the friction stays this planner's own and the plan's is taken
+                as unknown, so the next replan is of the full lap (and a window
+                checks the whole lap outside it).
 
         Raises:
-            InputError: the solution does not belong to this planner's NLP.
+            InputError: the solution does not belong to this planner's NLP, or it
+                violates the rows of the ``friction`` given.
         """
         if not isinstance(solution, Solution):
             raise InputError(f"adopt() takes a Solution, got {type(solution).__name__}")
+        if solution.w.shape != (self.nlp.n_w,) or solution.model != self.model.name:
+            raise InputError(
+                f"the solution ({solution.track_name}, {solution.model}, "
+                f"{solution.w.size} variables) does not fit this planner's NLP "
+                f"({self.track.name}, {self.model.name}, {self.nlp.n_w} variables)"
+            )
         with self._lock:
-            if solution.w.shape != (self.nlp.n_w,) or solution.model != self.model.name:
-                raise InputError(
-                    f"the solution ({solution.track_name}, {solution.model}, "
-                    f"{solution.w.size} variables) does not fit this planner's NLP "
-                    f"({self.track.name}, {self.model.name}, {self.nlp.n_w} variables)"
-                )
-            # the friction it was made with is not known for certain: windows check
-            # the whole lap outside them
-            self._last, self._last_params = solution, None
+            known = None
+            if friction is not None:
+                new_map = _as_friction(friction)
+                params = self._fit(new_map)[0]
+                viol = self.nlp.interval_violation(solution.w, params)
+                k = int(np.argmax(viol))
+                if viol[k] > ADOPT_MAX_VIOLATION:
+                    raise InputError(
+                        f"adopt(friction=...): the solution violates that map's rows by "
+                        f"{viol[k]:.2g} at s = {self.nlp.s_m[k]:.1f} m, so it was not "
+                        "solved on it: pass the map it was solved with, or none"
+                    )
+                self.friction, self._params, known = new_map, params, params
+            self._last, self._last_params = solution, known
             self._ipopt_duals = solution.solver != "sqp"
             # the QP layers' active sets belong to the plans they were solved on: the
             # next replan's first QP guesses its set from the adopted multipliers

@@ -315,6 +315,35 @@ def test_adopt_takes_a_matching_plan_only(planned) -> None:
         coarse.adopt("plan")  # type: ignore[arg-type]
 
 
+def test_adopt_with_the_plans_friction_keeps_windows_working(planned) -> None:
+    ipopt, _, patch, _ = planned
+    # a cold check solved by a second planner on the current map (the patch), taken
+    # by the planner that replans: with its map the plan counts as the planner's own
+    patched = FrictionMap.constant(1.0).patched(tuple(patch))
+    check = Planner(ipopt.track, "devbot", patched).solve()
+    assert check.status == "optimal"
+    sqp = Planner(ipopt.track, "devbot", 1.0)
+    with pytest.raises(InputError, match=r"violates that map's rows by .* at s = "):
+        sqp.adopt(check, friction=1.0)  # not the map it was solved on
+    assert sqp.last is None and sqp.friction.constant_mu == 1.0  # refused: unchanged
+    sqp.adopt(check, friction=patched)
+    assert sqp.last is check and sqp.friction is patched
+    # nothing changed since: a window has nothing to do ...
+    same = sqp.replan(None, window="auto")
+    assert same.stats["window"]["full_lap"] == "no friction changed"
+    assert same.status == "optimal" and same.iterations == 0
+    # ... and a new patch gets its window, where a plan adopted without its map
+    # takes the full lap
+    k = ipopt.track.n_points // 2 + 20
+    wet = [CirclePatch(float(ipopt.track.x_m[k]), float(ipopt.track.y_m[k]), 20.0, 0.7)]
+    sqp.adopt(check, friction=patched)
+    windowed = sqp.replan(wet, window="auto")
+    assert windowed.status == "optimal" and "length_m" in windowed.stats["window"]
+    sqp.adopt(check)
+    unknown = sqp.replan(wet, window="auto")
+    assert unknown.stats["window"]["full_lap"] == "the plan's friction is not known (adopted)"
+
+
 def test_a_planner_needs_a_track_or_its_path() -> None:
     with pytest.raises(InputError, match=r"Track\.example"):
         Planner(None, "devbot", 1.0)  # type: ignore[arg-type]
