@@ -250,7 +250,14 @@ class Planner:
             ends ``infeasible`` or ``failed`` (``RETRY_COLD``) is solved once more
             by the SQP from the initial guess; ``stats["warm_attempt"]`` then holds
             the warm solve's status, iterations and time, and ``solve_time_s``
-            counts both.
+            counts both.  So is an SQP window (given, automatic or the window
+            first) from the initial guess inside it, its ends still pinned to the
+            plan (:meth:`seqlap.window.Window.start_inside`): measured on
+            Shanghai's 20th random circle (``benchmarks/random_updates.py --seed
+            7``) and generated circuit 19's fourth, where the plan led the window
+            into a spin, 9.6 s against 80 s and 4.9 s against 13.3 s (the window,
+            the warm full lap and the full lap from the guess before), to laps
+            0.038 s above and 0.039 s below those (``docs/HISTORY.md``, stop 33).
         window_first: with ``solver="sqp"``, a warm full-lap replan after a local
             update that the plan no longer meets (its rows on the changed intervals
             broken by more than ``WINDOW_FIRST_MIN_VIOLATION``) first replans the
@@ -560,8 +567,15 @@ class Planner:
         p_win = win.params(params)
         w0, lam0 = win.start(last.w, last.lam_g)
         if self.solver_name == "sqp":
-            res = solver.solve(p_win, w0, lam0)
+            # the plan can lead the window into a spin as it can the full lap: then
+            # once more from the initial guess inside it, its ends still pinned
+            res, solve_time_s, warm = self._sqp_retrying(
+                solver, p_win, w0, lam0, "window",
+                lambda: win.start_inside(last.w, initial_guess(self.nlp, params)),
+            )  # fmt: skip
             stats: dict[str, Any] = _sqp_stats(res)
+            if warm is not None:
+                stats["warm_attempt"] = warm
         else:
             nb = self.nlp.n_blk
             lam_x_last = last.stats.get("lam_x")
@@ -570,6 +584,7 @@ class Planner:
                 lam_x_full = np.asarray(lam_x_last).reshape(self.nlp.n_intervals, nb)
                 lam_x0 = lam_x_full[win.blocks].ravel()
             res = solver.solve(p_win, w0, lam0, lam_x0)
+            solve_time_s = res.solve_time_s
             stats = {"return_status": res.return_status}
             lam_x_new = None
             if lam_x_last is not None:
@@ -579,7 +594,7 @@ class Planner:
             stats["lam_x"] = lam_x_new
         w, lam_g = win.stitch(last.w, last.lam_g, res.w, res.lam_g)
         stats["window"] = {"s_start_m": win.s_start_m, "length_m": win.length_m, "m": win.m}
-        return _Stitched(res, w, lam_g, stats, res.solve_time_s)
+        return _Stitched(res, w, lam_g, stats, solve_time_s)
 
     def _run_auto_window(self, params, *, fit_time_s: float, t_start: float) -> Solution:
         """``replan(..., window="auto")``: a window around the intervals whose friction
@@ -602,6 +617,8 @@ class Planner:
             "solve_time_s": sol.solve_time_s,
             "reason": slides or sol.stats.get("reason"),
         }
+        if "warm_attempt" in sol.stats:
+            attempt["warm_attempt"] = sol.stats["warm_attempt"]
         why = slides or f"the window ended {sol.status}"
         log.info("%s; replanning the full lap", why)
         full = self._run(params, last.w, last.lam_g, fit_time_s=fit_time_s, t_start=t_start)
@@ -637,8 +654,9 @@ class Planner:
             "iterations": windowed.res.iterations,
             "solve_time_s": windowed.solve_time_s,
         }
-        if "reason" in windowed.stats:
-            info["reason"] = windowed.stats["reason"]
+        for key in ("reason", "warm_attempt"):
+            if key in windowed.stats:
+                info[key] = windowed.stats[key]
         return replace(
             full,
             stats={**full.stats, "window_first": info},
@@ -784,20 +802,10 @@ class Planner:
         if reason is not None:
             return self._not_run(params, w0, lam, reason, fit_time_s, t_start)
         if self.solver_name == "sqp":
-            res = self._solver.solve(params, w0, lam, max_time_s=max_time_s)
-            solve_time_s = res.solve_time_s
-            warm = None
-            if lam is not None and res.status in RETRY_COLD:
-                # a warm start can lead the SQP astray: once more from the guess
-                warm = self._attempt(res)
-                log.warning(
-                    "warm SQP replan ended %s after %d iterations; solving again from the "
-                    "initial guess",
-                    res.status, res.iterations,
-                )  # fmt: skip
-                self._solver.forget_active_set()
-                res = self._solver.solve(params, initial_guess(self.nlp, params), None)
-                solve_time_s += res.solve_time_s
+            res, solve_time_s, warm = self._sqp_retrying(
+                self._solver, params, w0, lam, "replan",
+                lambda: initial_guess(self.nlp, params), max_time_s=max_time_s,
+            )  # fmt: skip
             lam_g = res.lam_g
             stats = _sqp_stats(res)
             if warm is not None:
@@ -819,6 +827,26 @@ class Planner:
             solve_time_s = res.solve_time_s
         stats["fit_time_s"] = fit_time_s
         return self._solution(params, res.w, res, lam_g, stats, solver, qp, solve_time_s, t_start)
+
+    def _sqp_retrying(
+        self, solver, params, w0, lam, what: str, guess, max_time_s: float | None = None
+    ) -> tuple[Any, float, dict[str, Any] | None]:
+        """The SQP ``solver`` from ``w0``, ``lam``; a warm solve (``lam`` given) that
+        ends in ``RETRY_COLD`` once more from ``guess()`` (the initial guess, built
+        only then), without multipliers: a warm start can lead the SQP astray.
+        Returns the result, the time of both solves [s] and the warm attempt (None
+        when there was no second solve)."""
+        res = solver.solve(params, w0, lam, max_time_s=max_time_s)
+        if lam is None or res.status not in RETRY_COLD:
+            return res, res.solve_time_s, None
+        warm = self._attempt(res)
+        log.warning(
+            "warm SQP %s ended %s after %d iterations; solving it again from the initial guess",
+            what, res.status, res.iterations,
+        )  # fmt: skip
+        solver.forget_active_set()
+        again = solver.solve(params, guess(), None)
+        return again, res.solve_time_s + again.solve_time_s, warm
 
     def _attempt(self, res: Any) -> dict[str, Any]:
         """What an SQP solve that did not converge did (for ``stats``)."""

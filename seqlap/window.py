@@ -128,6 +128,17 @@ class Window:
             lam0 = np.where(self._kept_rows(), lam, 0.0).ravel()
         return w0, lam0
 
+    def start_inside(self, w_full: np.ndarray, w_inside: np.ndarray) -> np.ndarray:
+        """The window's scaled primal vector with entry and exit pinned to the plan
+        ``w_full`` (n_w,) and the free blocks between them taken from ``w_inside``
+        (n_w,, e.g. the lap's initial guess for the new friction): a start that
+        owes nothing to the plan's line inside the window."""
+        full = self.full
+        W = full.blocks(w_full).copy()
+        free = self.blocks[2 : self.m]  # blocks 0, 1 and m are pinned (module docstring)
+        W[free] = full.blocks(w_inside)[free]
+        return self.start(W.ravel(), None)[0]
+
     def stitch(
         self,
         w_full: np.ndarray,

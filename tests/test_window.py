@@ -114,20 +114,25 @@ def test_a_window_whose_pinned_exit_cannot_be_reached_is_infeasible(planned) -> 
     k = int(np.argmax(first.ax_mps2))
     patch = [CirclePatch(float(first.x_m[k]), float(first.y_m[k]), 15.0, 0.3)]
     window = (float(ipopt.track.s_m[k]) - 150.0, 195.0)
-    statuses, iterations = {}, {}
+    statuses, solutions = {}, {}
     for planner in (sqp, ipopt):
         _back_to(planner, first)
         sol = planner.replan(patch, window=window)
         statuses[planner.solver_name] = sol.status
-        iterations[planner.solver_name] = sol.iterations
+        solutions[planner.solver_name] = sol
         assert sol.max_violation > 1e-2
         assert planner.last is first
     # the SQP says so (by the stall rule: with rows left elastic the violation fell
     # by less than 10 % in 15 iterations), at the first such crawl: a warm solve ends
     # there below the l1 cap too (22 iterations, 0.65 s, measured; 38 when the
-    # weights first had to climb to the cap)
+    # weights first had to climb to the cap) ...
     assert statuses == {"sqp": "infeasible", "ipopt": "infeasible"}
-    assert iterations["sqp"] < 30
+    warm = solutions["sqp"].stats["warm_attempt"]
+    assert warm["status"] == "infeasible" and warm["iterations"] < 30
+    # ... and again from the guess inside the window (a cold solve, which counts a
+    # crawl at the l1 cap only: 43 iterations, measured), both counted
+    assert solutions["sqp"].solve_time_s > warm["solve_time_s"]
+    assert "warm_attempt" not in solutions["ipopt"].stats  # IPOPT's window: once
 
 
 def test_an_automatic_window_covers_the_change_with_lead_and_tail() -> None:
@@ -429,6 +434,42 @@ def test_a_warm_replan_that_ends_infeasible_is_solved_again_from_the_guess(
     assert sol.solve_time_s > warm["solve_time_s"] > 0.0  # both solves counted
     assert sol.summary()["warm_attempt"] == warm
     assert "fallback_from" not in sol.stats
+
+
+def test_a_window_that_ends_infeasible_is_solved_again_from_the_guess_inside_it(
+    planned, monkeypatch
+) -> None:
+    ipopt, first, patch, s_patch = planned
+    sqp = Planner(ipopt.track, "devbot", 1.0, fallback=False)
+    window = (s_patch - 150.0, 350.0)
+    _back_to(sqp, first)
+    win, solver = sqp._window_solver(window)
+    real = solver.solve
+    starts = []
+
+    def led_astray(params, w0, lam_g0=None, **limits):
+        """The real solve; one from the plan reported ``infeasible`` (as on Shanghai's
+        random updates and generated circuit 19, where the plan led into a spin)."""
+        res = real(params, w0, lam_g0, **limits)
+        starts.append(w0.copy())
+        return dataclasses.replace(res, status="infeasible") if lam_g0 is not None else res
+
+    monkeypatch.setattr(solver, "solve", led_astray)
+    sol = sqp.replan(patch, window=window)
+    assert len(starts) == 2  # from the plan, then from the guess inside the window
+    assert sol.status == "optimal" and sol.max_violation <= 1e-6 and sqp.last is sol
+    warm = sol.stats["warm_attempt"]
+    assert warm["status"] == "infeasible" and warm["iterations"] > 0
+    assert sol.solve_time_s > warm["solve_time_s"] > 0.0  # both solves counted
+    # the second start: the plan's ends, the guess's inside
+    nb = sqp.nlp.n_blk
+    plan_start = starts[0].reshape(win.m + 1, nb)
+    guess_start = starts[1].reshape(win.m + 1, nb)
+    assert np.array_equal(guess_start[[0, 1, win.m]], plan_start[[0, 1, win.m]])
+    assert np.max(np.abs(guess_start[2 : win.m] - plan_start[2 : win.m])) > 1e-2
+    # the rest of the lap is the plan's
+    _, inside = _inside(sqp, sol.stats["window"])
+    assert np.allclose(sol.n_m[~inside], first.n_m[~inside], atol=1e-9)
 
 
 def test_a_planner_keeps_a_bounded_number_of_window_solvers() -> None:
