@@ -835,17 +835,20 @@ class Planner:
         ends in ``RETRY_COLD`` once more from ``guess()`` (the initial guess, built
         only then), without multipliers: a warm start can lead the SQP astray.
         Returns the result, the time of both solves [s] and the warm attempt (None
-        when there was no second solve)."""
+        when there was no second solve).  Under a wall-time limit (``max_time_s``,
+        else the solver's option) the second solve gets what the first left."""
         res = solver.solve(params, w0, lam, max_time_s=max_time_s)
         if lam is None or res.status not in RETRY_COLD:
             return res, res.solve_time_s, None
+        limit = solver.options.max_time_s if max_time_s is None else max_time_s
+        left = None if limit is None else max(0.0, limit - res.solve_time_s)
         warm = self._attempt(res)
         log.warning(
             "warm SQP %s ended %s after %d iterations; solving it again from the initial guess",
             what, res.status, res.iterations,
         )  # fmt: skip
         solver.forget_active_set()
-        again = solver.solve(params, guess(), None)
+        again = solver.solve(params, guess(), None, max_time_s=left)
         return again, res.solve_time_s + again.solve_time_s, warm
 
     def _attempt(self, res: Any) -> dict[str, Any]:

@@ -440,23 +440,31 @@ def test_a_window_that_ends_infeasible_is_solved_again_from_the_guess_inside_it(
     planned, monkeypatch
 ) -> None:
     ipopt, first, patch, s_patch = planned
-    sqp = Planner(ipopt.track, "devbot", 1.0, fallback=False)
+    deadline_s = 100.0
+    sqp = Planner(
+        ipopt.track, "devbot", 1.0, fallback=False, solver_options={"max_time_s": deadline_s}
+    )
     window = (s_patch - 150.0, 350.0)
     _back_to(sqp, first)
     win, solver = sqp._window_solver(window)
     real = solver.solve
-    starts = []
+    starts, limits_s, times_s = [], [], []
 
-    def led_astray(params, w0, lam_g0=None, **limits):
+    def led_astray(params, w0, lam_g0=None, max_time_s=None):
         """The real solve; one from the plan reported ``infeasible`` (as on Shanghai's
         random updates and generated circuit 19, where the plan led into a spin)."""
-        res = real(params, w0, lam_g0, **limits)
+        res = real(params, w0, lam_g0, max_time_s=max_time_s)
         starts.append(w0.copy())
+        limits_s.append(max_time_s)
+        times_s.append(res.solve_time_s)
         return dataclasses.replace(res, status="infeasible") if lam_g0 is not None else res
 
     monkeypatch.setattr(solver, "solve", led_astray)
     sol = sqp.replan(patch, window=window)
     assert len(starts) == 2  # from the plan, then from the guess inside the window
+    # the second solve gets what the first left of the deadline
+    assert limits_s[0] is None  # the option's
+    assert limits_s[1] == pytest.approx(deadline_s - times_s[0])
     assert sol.status == "optimal" and sol.max_violation <= 1e-6 and sqp.last is sol
     warm = sol.stats["warm_attempt"]
     assert warm["status"] == "infeasible" and warm["iterations"] > 0
