@@ -609,16 +609,8 @@ class Planner:
         if sol.status in CONVERGED and slides is None:
             info = {**sol.stats["window"], "auto": True}
             return replace(sol, stats={**sol.stats, "window": info})
-        attempt = {
-            "s_start_m": span[0],
-            "length_m": span[1],
-            "status": sol.status,
-            "iterations": sol.iterations,
-            "solve_time_s": sol.solve_time_s,
-            "reason": slides or sol.stats.get("reason"),
-        }
-        if "warm_attempt" in sol.stats:
-            attempt["warm_attempt"] = sol.stats["warm_attempt"]
+        attempt = _window_report(span, sol.status, sol.iterations, sol.solve_time_s, sol.stats)
+        attempt["reason"] = slides or sol.stats.get("reason")
         why = slides or f"the window ended {sol.status}"
         log.info("%s; replanning the full lap", why)
         full = self._run(params, last.w, last.lam_g, fit_time_s=fit_time_s, t_start=t_start)
@@ -647,16 +639,11 @@ class Planner:
             params, start.w, start.lam_g, fit_time_s=fit_time_s, t_start=t_start,
             max_time_s=None if limit is None else max(0.0, limit - windowed.solve_time_s),
         )  # fmt: skip
-        info = {
-            "s_start_m": span[0],
-            "length_m": span[1],
-            "status": windowed.status,
-            "iterations": windowed.res.iterations,
-            "solve_time_s": windowed.solve_time_s,
-        }
-        for key in ("reason", "warm_attempt"):
-            if key in windowed.stats:
-                info[key] = windowed.stats[key]
+        info = _window_report(
+            span, windowed.status, windowed.res.iterations, windowed.solve_time_s, windowed.stats
+        )
+        if "reason" in windowed.stats:
+            info["reason"] = windowed.stats["reason"]
         return replace(
             full,
             stats={**full.stats, "window_first": info},
@@ -914,6 +901,24 @@ class Planner:
         # the Solution is this planner's own until returned: stamp its total here
         sol.stats["total_time_s"] = time.perf_counter() - t_start
         return sol
+
+
+def _window_report(
+    span: tuple[float, float], status: str, iterations: int, solve_time_s: float, stats: dict
+) -> dict[str, Any]:
+    """What a window solved on the way to a full-lap answer did (``window_first``, or
+    an automatic window's ``attempt``): its ``span`` (s_start_m, length_m), status,
+    iterations and time [s], and the warm attempt in its ``stats`` if it had one."""
+    info = {
+        "s_start_m": span[0],
+        "length_m": span[1],
+        "status": status,
+        "iterations": iterations,
+        "solve_time_s": solve_time_s,
+    }
+    if "warm_attempt" in stats:
+        info["warm_attempt"] = stats["warm_attempt"]
+    return info
 
 
 def _circular_runs(indices: np.ndarray, n: int) -> list[tuple[int, int]]:
