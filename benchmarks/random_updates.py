@@ -1,11 +1,12 @@
 """Many local friction updates in a row, each replanned from the previous plan.
 
-Berlin (or ``--track``), ``devbot``, double track.  The first plan is a cold IPOPT
-solve on mu = 1, adopted by the replanner.  Then ``--updates`` random circles arrive
-one after the other (centre uniform on the track surface, radius 3..15 m, mu uniform
-in 0.3..1.2), each applied on top of the map so far and replanned warm from the
-previous plan with ``--solver`` (a full-lap SQP replan through the window around
-the change first where the plan violates the new rows, ``Planner(window_first=True)``;
+Berlin (or ``--track``), ``devbot`` (or ``--vehicle``), double track (or ``--model``).
+The first plan is a cold IPOPT solve on mu = 1 (or ``--friction``, as the CLI's),
+adopted by the replanner.  Then ``--updates`` random circles arrive one after the
+other (centre uniform on the track surface, radius 3..15 m, mu uniform in 0.3..1.2),
+each applied on top of the map so far and replanned warm from the previous plan with
+``--solver`` (a full-lap SQP replan through the window around the change first where
+the plan violates the new rows, ``Planner(window_first=True)``;
 ``--no-window-first`` starts it from the plan itself).
 Every ``--check-every``-th update is also solved cold with IPOPT, and the lap-time
 difference to the warm replan is reported (goal: within 0.01 s; counted both ways,
@@ -41,7 +42,9 @@ from pathlib import Path
 
 import numpy as np
 
-from seqlap.friction import CirclePatch
+from seqlap.errors import InputError
+from seqlap.friction import CirclePatch, load_friction_files
+from seqlap.model import MODELS
 from seqlap.planner import CONVERGED, DEFAULT_QP, DEFAULT_SOLVER, Planner
 from seqlap.track import Track
 
@@ -80,6 +83,15 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--track", default=str(DATA / "tracks" / "berlin_2018.csv"))
     parser.add_argument("--ds", type=float, default=3.0)
+    parser.add_argument("--vehicle", default="devbot", help="preset name or TOML file")
+    parser.add_argument("--model", default="double_track", choices=sorted(MODELS))
+    parser.add_argument(
+        "--friction",
+        nargs="+",
+        default=["1.0"],
+        metavar="MU|FILE",
+        help="the first plan's map, as seqlap plan's --friction (default: mu 1)",
+    )
     parser.add_argument("--updates", type=int, default=50)
     parser.add_argument("--solver", default=DEFAULT_SOLVER, choices=["ipopt", "sqp"])
     parser.add_argument("--qp", default=DEFAULT_QP)
@@ -110,20 +122,26 @@ def main(argv: list[str] | None = None) -> int:
     if not Path(args.track).is_file():
         print(f"random_updates: {args.track} not found", file=sys.stderr)
         return 2
-    track = Track.from_csv(args.track, ds_m=args.ds)
     rng = np.random.default_rng(args.seed)
     rng_lead = np.random.default_rng(args.seed + 1)  # window placements: the same circles
-    planner = Planner(
-        track,
-        "devbot",
-        1.0,
-        solver=args.solver,
-        qp=args.qp,
-        tyre_friction=args.tyre_friction,
-        fallback=args.fallback,
-        window_first=not args.no_window_first,
-    )
-    checker = Planner(track, "devbot", 1.0, solver="ipopt", tyre_friction=args.tyre_friction)
+    try:
+        track = Track.from_csv(args.track, ds_m=args.ds)
+        base = load_friction_files(args.friction)
+        options = {"model": args.model, "tyre_friction": args.tyre_friction}
+        planner = Planner(
+            track,
+            args.vehicle,
+            base,
+            solver=args.solver,
+            qp=args.qp,
+            fallback=args.fallback,
+            window_first=not args.no_window_first,
+            **options,
+        )
+        checker = Planner(track, args.vehicle, base, solver="ipopt", **options)
+    except InputError as exc:
+        print(f"random_updates: {exc}", file=sys.stderr)
+        return 2
     # the first plan is a cold IPOPT solve, handed to the replanner
     first = checker.solve()
     planner.adopt(first)

@@ -64,9 +64,16 @@ RETRY_COLD = ("infeasible", "failed")
 #: the faster in 39 of 43 (e.g. 0.70 s against 1.79 s, 0.86 s against 2.28 s).
 WINDOW_FIRST_MIN_VIOLATION = 1e-2
 #: A window whose line slides, its largest side slip |beta| above both SLIP_FACTOR
-#: times the plan's and SLIP_MIN_RAD, is not used: solved first, it is not the full
-#: lap's start (the full lap starts from the plan itself); as an automatic window
-#: (``replan(..., window="auto")``) it gives way to the full lap from the plan.
+#: times the plan's and SLIP_MIN_RAD, is solved again from the initial guess inside
+#: it (its ends pinned, :meth:`Planner._sqp_retrying`); if that one slides too, it is
+#: not used: solved first, it is not the full lap's start (the full lap starts from
+#: the plan itself); as an automatic window (``replan(..., window="auto")``) it gives
+#: way to the full lap from the plan.  The retry since stop 34: on Berlin with
+#: ``tum_racecar`` (``random_updates.py --vehicle tum_racecar --seed 11``, update 3,
+#: a circle of mu 0.63) the window slid (0.34 rad, the plan 0.10 rad) and so did the
+#: full lap from the plan, to a lap 0.55 s above the cold SQP's; from the guess the
+#: window kept 0.10 rad, and the full lap from it ended 0.41 s faster (87.016 s
+#: against 87.422 s) in 5.8 s against 8.6 s.
 #: Found on Sochi (``random_updates.py --seed 5``, update 18, a circle of mu 0.50 in
 #: a chicane): the window took the patch in a slide (beta 0.36 rad, counter-steer
 #: 0.28 rad; the plan's largest slip 0.13 rad), a line 0.44 s slower than the one
@@ -251,7 +258,8 @@ class Planner:
             by the SQP from the initial guess; ``stats["warm_attempt"]`` then holds
             the warm solve's status, iterations and time, and ``solve_time_s``
             counts both.  So is an SQP window (given, automatic or the window
-            first) from the initial guess inside it, its ends still pinned to the
+            first), and one whose line slides (``SLIP_FACTOR``), from the initial
+            guess inside it, its ends still pinned to the
             plan (:meth:`seqlap.window.Window.start_inside`): measured on
             Shanghai's 20th random circle (``benchmarks/random_updates.py --seed
             7``) and generated circuit 19's fourth, where the plan led the window
@@ -567,11 +575,13 @@ class Planner:
         p_win = win.params(params)
         w0, lam0 = win.start(last.w, last.lam_g)
         if self.solver_name == "sqp":
-            # the plan can lead the window into a spin as it can the full lap: then
-            # once more from the initial guess inside it, its ends still pinned
+            # the plan can lead the window into a spin or a slide as it can the full
+            # lap: then once more from the initial guess inside it, its ends still
+            # pinned (outside the window the line is the plan's, within its slip)
             res, solve_time_s, warm = self._sqp_retrying(
                 solver, p_win, w0, lam0, "window",
                 lambda: win.start_inside(last.w, initial_guess(self.nlp, params)),
+                slides=lambda r: self._slides(r.w, last.beta_rad, win.nlp),
             )  # fmt: skip
             stats: dict[str, Any] = _sqp_stats(res)
             if warm is not None:
@@ -650,11 +660,11 @@ class Planner:
             solve_time_s=full.solve_time_s + windowed.solve_time_s,
         )
 
-    def _slides(self, w: np.ndarray, beta_plan_rad: np.ndarray) -> str | None:
-        """Why the line ``w`` is not a start for the full lap when its largest side
-        slip exceeds the plan's (``beta_plan_rad`` (N,)) by SLIP_FACTOR and
-        SLIP_MIN_RAD, else None."""
-        beta = float(np.max(np.abs(self.nlp.unpack(w)["beta"])))
+    def _slides(self, w: np.ndarray, beta_plan_rad: np.ndarray, nlp: Any = None) -> str | None:
+        """Why the line ``w`` (of ``nlp``: a window's, else the lap's) is not a start
+        for the full lap when its largest side slip exceeds the plan's
+        (``beta_plan_rad`` (N,)) by SLIP_FACTOR and SLIP_MIN_RAD, else None."""
+        beta = float(np.max(np.abs((nlp or self.nlp).unpack(w)["beta"])))
         beta_plan = float(np.max(np.abs(beta_plan_rad)))
         if beta <= max(SLIP_FACTOR * beta_plan, SLIP_MIN_RAD):
             return None
@@ -816,23 +826,39 @@ class Planner:
         return self._solution(params, res.w, res, lam_g, stats, solver, qp, solve_time_s, t_start)
 
     def _sqp_retrying(
-        self, solver, params, w0, lam, what: str, guess, max_time_s: float | None = None
+        self,
+        solver,
+        params,
+        w0,
+        lam,
+        what: str,
+        guess,
+        max_time_s: float | None = None,
+        slides=None,
     ) -> tuple[Any, float, dict[str, Any] | None]:
         """The SQP ``solver`` from ``w0``, ``lam``; a warm solve (``lam`` given) that
-        ends in ``RETRY_COLD`` once more from ``guess()`` (the initial guess, built
-        only then), without multipliers: a warm start can lead the SQP astray.
-        Returns the result, the time of both solves [s] and the warm attempt (None
-        when there was no second solve).  Under a wall-time limit (``max_time_s``,
-        else the solver's option) the second solve gets what the first left."""
+        ends in ``RETRY_COLD``, or converges to a line that ``slides(res)`` (a reason
+        or None) rejects, once more from ``guess()`` (the initial guess, built only
+        then), without multipliers: a warm start can lead the SQP astray.  Returns
+        the result, the time of both solves [s] and the warm attempt (None when there
+        was no second solve).  Under a wall-time limit (``max_time_s``, else the
+        solver's option) the second solve gets what the first left."""
         res = solver.solve(params, w0, lam, max_time_s=max_time_s)
-        if lam is None or res.status not in RETRY_COLD:
+        if lam is None:
+            return res, res.solve_time_s, None
+        reason = None
+        if res.status in CONVERGED and slides is not None:
+            reason = slides(res)
+        if res.status not in RETRY_COLD and reason is None:
             return res, res.solve_time_s, None
         limit = solver.options.max_time_s if max_time_s is None else max_time_s
         left = None if limit is None else max(0.0, limit - res.solve_time_s)
         warm = self._attempt(res)
+        if reason is not None:
+            warm["reason"] = reason
         log.warning(
-            "warm SQP %s ended %s after %d iterations; solving it again from the initial guess",
-            what, res.status, res.iterations,
+            "warm SQP %s after %d iterations: %s; solving it again from the initial guess",
+            what, res.iterations, reason or f"it ended {res.status}",
         )  # fmt: skip
         solver.forget_active_set()
         again = solver.solve(params, guess(), None, max_time_s=left)

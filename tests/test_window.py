@@ -480,6 +480,53 @@ def test_a_window_that_ends_infeasible_is_solved_again_from_the_guess_inside_it(
     assert np.allclose(sol.n_m[~inside], first.n_m[~inside], atol=1e-9)
 
 
+@pytest.mark.parametrize("how", ["window_first", "auto"])
+def test_a_window_whose_line_slides_is_solved_again_from_the_guess_inside_it(
+    planned, monkeypatch, how
+) -> None:
+    """A window led from the plan into a slide (its largest side slip above the
+    plan's by SLIP_FACTOR and SLIP_MIN_RAD) is solved again from the guess inside
+    it, and that window is used (found on Berlin with tum_racecar, where the full
+    lap from the plan slid too and ended 0.41 s slower)."""
+    from seqlap.model import STATES
+    from seqlap.planner import SLIP_MIN_RAD
+
+    ipopt, _, patch, _ = planned
+    sqp = Planner(ipopt.track, "devbot", 1.0, fallback=False)
+    assert sqp.solve().status == "optimal"  # a plan of its own: a window first
+    span = sqp._window_first_span(sqp._fit(sqp.friction.patched(patch))[0])
+    assert span is not None  # the patch breaks the plan's rows: a window first
+    win, solver = sqp._window_solver(span)
+    real = solver.solve
+    starts = []
+    beta = STATES.index("beta")
+
+    def led_into_a_slide(params, w0, lam_g0=None, max_time_s=None):
+        """The real solve; the one from the plan returns its line with a side slip
+        of 2 SLIP_MIN_RAD in the middle of the window."""
+        res = real(params, w0, lam_g0, max_time_s=max_time_s)
+        starts.append(lam_g0 is not None)
+        if lam_g0 is None:
+            return res
+        blocks = win.nlp.blocks(res.w).copy()
+        blocks[win.m // 2, beta] = 2.0 * SLIP_MIN_RAD / win.nlp.x_scale[beta]
+        return dataclasses.replace(res, w=blocks.ravel())
+
+    monkeypatch.setattr(solver, "solve", led_into_a_slide)
+    sol = sqp.replan(patch, window="auto" if how == "auto" else None)
+    assert starts == [True, False]  # from the plan, then from the guess inside it
+    assert sol.status == "optimal" and sol.max_violation <= 1e-6
+    assert np.max(np.abs(sol.beta_rad)) < SLIP_MIN_RAD
+    if how == "auto":  # the window from the guess is the answer, not the full lap
+        assert "full_lap" not in sol.stats["window"]
+        warm = sol.stats["warm_attempt"]
+    else:  # the full lap starts from it: no reason recorded for a full lap from the plan
+        info = sol.stats["window_first"]
+        assert "reason" not in info
+        warm = info["warm_attempt"]
+    assert warm["status"] == "optimal" and "slides" in warm["reason"]
+
+
 def test_a_planner_keeps_a_bounded_number_of_window_solvers() -> None:
     from seqlap.planner import WINDOW_SOLVERS_KEPT
 
