@@ -21,7 +21,7 @@ import numbers
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -68,22 +68,23 @@ WINDOW_FIRST_MIN_VIOLATION = 1e-2
 #: it (its ends pinned, :meth:`Planner._sqp_retrying`); if that one slides too, it is
 #: not used: solved first, it is not the full lap's start (the full lap starts from
 #: the plan itself); as an automatic window (``replan(..., window="auto")``) it gives
-#: way to the full lap from the plan.  The retry since stop 34: on Berlin with
-#: ``tum_racecar`` (``random_updates.py --vehicle tum_racecar --seed 11``, update 3,
-#: a circle of mu 0.63) the window slid (0.34 rad, the plan 0.10 rad) and so did the
-#: full lap from the plan, to a lap 0.55 s above the cold SQP's; from the guess the
-#: window kept 0.10 rad, and the full lap from it ended 0.41 s faster (87.016 s
-#: against 87.422 s) in 5.8 s against 8.6 s.
+#: way to the full lap from the plan.
 #: Found on Sochi (``random_updates.py --seed 5``, update 18, a circle of mu 0.50 in
 #: a chicane): the window took the patch in a slide (beta 0.36 rad, counter-steer
 #: 0.28 rad; the plan's largest slip 0.13 rad), a line 0.44 s slower than the one
 #: the full lap from the plan finds (beta 0.13 rad), and the full lap from the
 #: window's plan stayed near it.  With automatic windows that update took 0.71 s to
 #: 170.040 s before the rule and 5.1 s to 169.599 s with it (the rule fired on no
-#: other of Sochi's 30 updates, nor on any of Berlin's 50).  The same sign of a poor
-#: local optimum: the warm start led into a spin on generated circuit 19 (0.49 rad,
-#: see RETRY_COLD), and the cold SQP solve of Berlin's oil spot ends ``infeasible``
-#: in a slide (0.76 rad; the replans' lines 0.12 rad).
+#: other of Sochi's 30 updates, nor on any of Berlin's 50); since the retry from the
+#: guess (stop 34), 2.8 s to the same lap, by the window.  The retry was found on
+#: Berlin with ``tum_racecar`` (``random_updates.py --vehicle tum_racecar --seed
+#: 11``, update 3, a circle of mu 0.63): the window slid (0.34 rad, the plan 0.10
+#: rad) and so did the full lap from the plan, to a lap 0.55 s above the cold SQP's;
+#: from the guess the window kept 0.10 rad, and the full lap from it ended 0.41 s
+#: faster (87.016 s against 87.422 s) in 5.8 s against 8.6 s.  The same sign of a
+#: poor local optimum: the warm start led into a spin on generated circuit 19 (0.49
+#: rad, see RETRY_COLD), and the cold SQP solve of Berlin's oil spot ends
+#: ``infeasible`` in a slide (0.76 rad; the replans' lines 0.12 rad).
 SLIP_FACTOR = 2.0
 SLIP_MIN_RAD = 0.2
 #: NLP solvers by name: the SQP of :mod:`seqlap.sqp` and the IPOPT reference.
@@ -834,7 +835,7 @@ class Planner:
         what: str,
         guess,
         max_time_s: float | None = None,
-        slides=None,
+        slides: Callable[[Any], str | None] | None = None,
     ) -> tuple[Any, float, dict[str, Any] | None]:
         """The SQP ``solver`` from ``w0``, ``lam``; a warm solve (``lam`` given) that
         ends in ``RETRY_COLD``, or converges to a line that ``slides(res)`` (a reason
