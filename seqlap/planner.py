@@ -136,6 +136,32 @@ class _Stitched:
         return self.res.status
 
 
+def _ended_badly(res: Any) -> str | None:
+    """Why a warm full-lap SQP result is solved again from the guess: it ended in
+    ``RETRY_COLD``; else None."""
+    return f"it ended {res.status}" if res.status in RETRY_COLD else None
+
+
+def _window_astray(res: Any, slides: str | None) -> str | None:
+    """Why a warm SQP window result is solved again from the guess inside it (its
+    ends still pinned), ``slides`` being :meth:`Planner._slides` of its line: it
+    ended ``failed``, or its line slides (``infeasible`` or converged).  A window
+    that ends ``infeasible`` without a slide is not: its pinned ends are what the
+    full lap does not have, and the guess keeps them.  Measured (stop 34, the
+    window from the plan): Shanghai's 20th random circle and generated circuit 19's
+    fourth ended ``infeasible`` in a spin (0.46 and 0.49 rad, the plans' 0.11 rad),
+    and the guess solved them; ``tum_racecar``'s 25th random circle on Berlin and
+    its oil spot ended ``infeasible`` at 0.17 and 0.20 rad (the plans' 0.09-0.10
+    rad), an end out of reach (on the first, with the exit 300 m later the window
+    was ``optimal``), and from the guess ``infeasible`` again (23 and 58 more
+    iterations, 9.0 s on the oil spot)."""
+    if res.status == "failed":
+        return "it ended failed"
+    if res.status == "infeasible" and slides is not None:
+        return f"it ended infeasible; {slides}"
+    return slides if res.status in CONVERGED else None
+
+
 def _sqp_stats(res: Any) -> dict[str, Any]:
     """The Solution ``stats`` of an SQP result: KKT errors, QP iterations, per-phase
     timings, the iteration log and the active-set layer's counts."""
@@ -259,8 +285,9 @@ class Planner:
             by the SQP from the initial guess; ``stats["warm_attempt"]`` then holds
             the warm solve's status, iterations and time, and ``solve_time_s``
             counts both.  So is an SQP window (given, automatic or the window
-            first), and one whose line slides (``SLIP_FACTOR``), from the initial
-            guess inside it, its ends still pinned to the
+            first) that ends ``failed``, or whose line slides (``SLIP_FACTOR``;
+            converged or ``infeasible``: see :func:`_window_astray`), from the
+            initial guess inside it, its ends still pinned to the
             plan (:meth:`seqlap.window.Window.start_inside`): measured on
             Shanghai's 20th random circle (``benchmarks/random_updates.py --seed
             7``) and generated circuit 19's fourth, where the plan led the window
@@ -582,7 +609,7 @@ class Planner:
             res, solve_time_s, warm = self._sqp_retrying(
                 solver, p_win, w0, lam0, "window",
                 lambda: win.start_inside(last.w, initial_guess(self.nlp, params)),
-                slides=lambda r: self._slides(r.w, last.beta_rad, win.nlp),
+                astray=lambda r: _window_astray(r, self._slides(r.w, last.beta_rad, win.nlp)),
             )  # fmt: skip
             stats: dict[str, Any] = _sqp_stats(res)
             if warm is not None:
@@ -835,31 +862,28 @@ class Planner:
         what: str,
         guess,
         max_time_s: float | None = None,
-        slides: Callable[[Any], str | None] | None = None,
+        astray: Callable[[Any], str | None] | None = None,
     ) -> tuple[Any, float, dict[str, Any] | None]:
         """The SQP ``solver`` from ``w0``, ``lam``; a warm solve (``lam`` given) that
-        ends in ``RETRY_COLD``, or converges to a line that ``slides(res)`` (a reason
-        or None) rejects, once more from ``guess()`` (the initial guess, built only
-        then), without multipliers: a warm start can lead the SQP astray.  Returns
-        the result, the time of both solves [s] and the warm attempt (None when there
-        was no second solve).  Under a wall-time limit (``max_time_s``, else the
-        solver's option) the second solve gets what the first left."""
+        the start led astray once more from ``guess()`` (the initial guess, built
+        only then), without multipliers.  ``astray(res)`` says why the warm result
+        ``res`` is to be solved again, or None; by default, when it ends in
+        ``RETRY_COLD``.  Returns the result, the time of both solves [s] and the warm
+        attempt (None when there was no second solve; its ``reason`` is
+        ``astray``'s).  Under a wall-time limit (``max_time_s``, else the solver's
+        option) the second solve gets what the first left."""
         res = solver.solve(params, w0, lam, max_time_s=max_time_s)
         if lam is None:
             return res, res.solve_time_s, None
-        reason = None
-        if res.status in CONVERGED and slides is not None:
-            reason = slides(res)
-        if res.status not in RETRY_COLD and reason is None:
+        reason = (astray or _ended_badly)(res)
+        if reason is None:
             return res, res.solve_time_s, None
         limit = solver.options.max_time_s if max_time_s is None else max_time_s
         left = None if limit is None else max(0.0, limit - res.solve_time_s)
-        warm = self._attempt(res)
-        if reason is not None:
-            warm["reason"] = reason
+        warm = {**self._attempt(res), "reason": reason}
         log.warning(
             "warm SQP %s after %d iterations: %s; solving it again from the initial guess",
-            what, res.iterations, reason or f"it ended {res.status}",
+            what, res.iterations, reason,
         )  # fmt: skip
         solver.forget_active_set()
         again = solver.solve(params, guess(), None, max_time_s=left)

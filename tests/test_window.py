@@ -129,8 +129,11 @@ def test_a_window_whose_pinned_exit_cannot_be_reached_is_infeasible(planned) -> 
     assert statuses == {"sqp": "infeasible", "ipopt": "infeasible"}
     warm = solutions["sqp"].stats["warm_attempt"]
     assert warm["status"] == "infeasible" and warm["iterations"] < 30
-    # ... and again from the guess inside the window (a cold solve, which counts a
-    # crawl at the l1 cap only: 43 iterations, measured), both counted
+    # ... and, as its line slides at that point (0.28 rad, the plan's 0.10 rad,
+    # measured), again from the guess inside the window (a cold solve, which counts
+    # a crawl at the l1 cap only: 43 iterations, measured), both counted: the rule
+    # cannot tell this exit out of reach from a start that led astray
+    assert "slides" in warm["reason"]
     assert solutions["sqp"].solve_time_s > warm["solve_time_s"]
     assert "warm_attempt" not in solutions["ipopt"].stats  # IPOPT's window: once
 
@@ -431,14 +434,18 @@ def test_a_warm_replan_that_ends_infeasible_is_solved_again_from_the_guess(
     assert sol.max_violation <= 1e-6
     warm = sol.stats["warm_attempt"]
     assert warm["status"] == "infeasible" and warm["iterations"] > 0
+    assert warm["reason"] == "it ended infeasible"
     assert sol.solve_time_s > warm["solve_time_s"] > 0.0  # both solves counted
     assert sol.summary()["warm_attempt"] == warm
     assert "fallback_from" not in sol.stats
 
 
-def test_a_window_that_ends_infeasible_is_solved_again_from_the_guess_inside_it(
+def test_a_window_that_ends_infeasible_in_a_slide_is_solved_again_from_the_guess_inside_it(
     planned, monkeypatch
 ) -> None:
+    from seqlap.model import STATES
+    from seqlap.planner import SLIP_MIN_RAD
+
     ipopt, first, patch, s_patch = planned
     deadline_s = 100.0
     sqp = Planner(
@@ -451,13 +458,19 @@ def test_a_window_that_ends_infeasible_is_solved_again_from_the_guess_inside_it(
     starts, limits_s, times_s = [], [], []
 
     def led_astray(params, w0, lam_g0=None, max_time_s=None):
-        """The real solve; one from the plan reported ``infeasible`` (as on Shanghai's
-        random updates and generated circuit 19, where the plan led into a spin)."""
+        """The real solve; one from the plan reported ``infeasible`` in a slide (as on
+        Shanghai's random updates and generated circuit 19, where the plan led into
+        a spin)."""
         res = real(params, w0, lam_g0, max_time_s=max_time_s)
         starts.append(w0.copy())
         limits_s.append(max_time_s)
         times_s.append(res.solve_time_s)
-        return dataclasses.replace(res, status="infeasible") if lam_g0 is not None else res
+        if lam_g0 is None:
+            return res
+        blocks = win.nlp.blocks(res.w).copy()
+        beta = STATES.index("beta")
+        blocks[win.m // 2, beta] = 2.0 * SLIP_MIN_RAD / win.nlp.x_scale[beta]
+        return dataclasses.replace(res, status="infeasible", w=blocks.ravel())
 
     monkeypatch.setattr(solver, "solve", led_astray)
     sol = sqp.replan(patch, window=window)
@@ -468,6 +481,7 @@ def test_a_window_that_ends_infeasible_is_solved_again_from_the_guess_inside_it(
     assert sol.status == "optimal" and sol.max_violation <= 1e-6 and sqp.last is sol
     warm = sol.stats["warm_attempt"]
     assert warm["status"] == "infeasible" and warm["iterations"] > 0
+    assert warm["reason"].startswith("it ended infeasible; the window's line slides")
     assert sol.solve_time_s > warm["solve_time_s"] > 0.0  # both solves counted
     # the second start: the plan's ends, the guess's inside
     nb = sqp.nlp.n_blk
@@ -478,6 +492,34 @@ def test_a_window_that_ends_infeasible_is_solved_again_from_the_guess_inside_it(
     # the rest of the lap is the plan's
     _, inside = _inside(sqp, sol.stats["window"])
     assert np.allclose(sol.n_m[~inside], first.n_m[~inside], atol=1e-9)
+
+
+def test_a_window_that_ends_infeasible_without_a_slide_is_not_solved_again(
+    planned, monkeypatch
+) -> None:
+    """Its pinned ends are what the full lap does not have, and the guess inside it
+    keeps them (found with tum_racecar on Berlin: both starts ``infeasible``, an
+    end out of reach): the window first leaves the full lap to the plan at once."""
+    ipopt, _, patch, _ = planned
+    sqp = Planner(ipopt.track, "devbot", 1.0, fallback=False)
+    assert sqp.solve().status == "optimal"  # a plan of its own: a window first
+    span = sqp._window_first_span(sqp._fit(sqp.friction.patched(patch))[0])
+    _, solver = sqp._window_solver(span)
+    real = solver.solve
+    starts = []
+
+    def out_of_reach(params, w0, lam_g0=None, max_time_s=None):
+        """The real solve, reported ``infeasible``; its line as it is (no slide)."""
+        res = real(params, w0, lam_g0, max_time_s=max_time_s)
+        starts.append(lam_g0 is not None)
+        return dataclasses.replace(res, status="infeasible")
+
+    monkeypatch.setattr(solver, "solve", out_of_reach)
+    sol = sqp.replan(patch)
+    assert starts == [True]  # from the plan only
+    info = sol.stats["window_first"]
+    assert info["status"] == "infeasible" and "warm_attempt" not in info
+    assert sol.status == "optimal" and sol.max_violation <= 1e-6  # the full lap's
 
 
 @pytest.mark.parametrize("how", ["window_first", "auto"])
