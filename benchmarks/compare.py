@@ -14,8 +14,10 @@ bar figure of the times.  Cases:
   instead (what a planner that plans and replans with the SQP does), full lap and
   window.  The window rows replan the window that ``Planner.replan(...,
   window="auto")`` places (:func:`seqlap.window.window_around`: from 150 m before
-  the intervals whose friction changed, at least 500 m); a change all over the lap
-  (the rain onset) has none.  The ``(window first)`` rows are the full-lap replans
+  the intervals whose friction changed, at least 500 m; here without the planner's
+  extension to where the plan has slack at the ends, which does not lengthen the
+  shared scenarios' windows); a change all over the lap (the rain onset) has none.
+  The ``(window first)`` rows are the full-lap replans
   of a :class:`seqlap.Planner` from its own plan (``Planner.replan(update)`` with
   ``window_first``, its default; not from IPOPT's plan, whose multipliers mislead
   it): the window first where the plan breaks the new rows, then the full lap from

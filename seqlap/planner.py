@@ -489,7 +489,9 @@ class Planner:
                 ``"auto"``: the planner places the window around the intervals
                 whose fitted friction differs from the plan's
                 (:func:`seqlap.window.window_around`: from 150 m before them to
-                at least 300 m after, at least 500 m long) and replans the full
+                at least 300 m after, at least 500 m long, its ends moved to
+                where the plan has slack, :func:`seqlap.window.plan_slack`) and
+                replans the full
                 lap instead when nothing changed, when the changes span too much
                 of the lap, when the plan was adopted (its friction unknown),
                 when the window's replan does not converge (``infeasible``: a
@@ -735,14 +737,17 @@ class Planner:
         friction parameters in ``params`` differ from the plan's
         (:func:`seqlap.window.window_around`), or None and why there is none; and
         the (N,) mask of those intervals (None for an adopted plan)."""
-        from seqlap.window import window_around
+        from seqlap.window import plan_slack, window_around
 
         changed = self._changed_intervals(params)
         if changed is None:
             return None, "the plan's friction is not known (adopted)", None
         if not changed.any():
             return None, "no friction changed", changed
-        return window_around(changed, self.nlp.ds_m), "the changes span too much", changed
+        last = self._last
+        slack = plan_slack(last.ax_mps2, last.v_mps, self.vehicle.v_max_mps)
+        span = window_around(changed, self.nlp.ds_m, **slack)
+        return span, "the changes span too much", changed
 
     def _changed_intervals(self, params: np.ndarray) -> np.ndarray | None:
         """(N,) mask of the intervals whose friction parameters in ``params`` (N, n_p)

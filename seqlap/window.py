@@ -63,6 +63,21 @@ AUTO_MIN_LENGTH_M = 500.0
 #: Largest share of the lap an automatic window may cover; beyond it the full lap
 #: is replanned (a window that long saves little and pins more).
 AUTO_MAX_SHARE = 0.5
+#: How far [m] an automatic window reaches beyond the nearest interval where the
+#: plan has slack, when its lead or tail has none (:func:`window_around`).  An end
+#: pinned where the car cannot deviate from the plan is out of reach: an entry in
+#: the middle of a braking zone at the grip limit leaves no room to brake for a
+#: patch, an exit on full throttle below the top speed none to make up lost speed.
+#: Found with ``tum_racecar`` (top speed 70 m/s; devbot's 42.5 m/s is reached on
+#: most straights): on Berlin's random circle 25 the exit 300 m after the change met
+#: the plan still accelerating (50.8 m/s, 2.0 m/s^2) and the window ended
+#: ``infeasible``; 300 m later, past a braking zone, it was ``optimal``.
+SLACK_MARGIN_M = 30.0
+#: Longitudinal deceleration [m/s^2] above which a plan counts as braking, and
+#: distance to the top speed [m/s] within which it counts as held there
+#: (:func:`plan_slack`).
+SLACK_AX_MPS2 = 0.5
+SLACK_V_MPS = 0.5
 
 
 @dataclass
@@ -197,6 +212,17 @@ def changed_intervals(params: np.ndarray, before: np.ndarray) -> np.ndarray:
     return np.any(np.asarray(params) != np.asarray(before), axis=1)
 
 
+def plan_slack(ax_mps2: np.ndarray, v_mps: np.ndarray, v_max_mps: float) -> dict[str, np.ndarray]:
+    """Where a plan (its (N,) longitudinal acceleration [m/s^2] and speed [m/s])
+    leaves a window's ends room, as :func:`window_around`'s ``entry_slack`` and
+    ``exit_slack`` (N,) bool: it does not brake (ax above -SLACK_AX_MPS2), so a car
+    can brake there instead; it brakes, or runs within SLACK_V_MPS of the top speed
+    ``v_max_mps``, so a slower car catches up."""
+    braking = np.asarray(ax_mps2) < -SLACK_AX_MPS2
+    top = np.asarray(v_mps) >= v_max_mps - SLACK_V_MPS
+    return {"entry_slack": ~braking, "exit_slack": braking | top}
+
+
 def window_around(
     changed: np.ndarray,
     ds_m: float,
@@ -204,6 +230,8 @@ def window_around(
     tail_m: float = AUTO_TAIL_M,
     min_length_m: float = AUTO_MIN_LENGTH_M,
     max_share: float = AUTO_MAX_SHARE,
+    entry_slack: np.ndarray | None = None,
+    exit_slack: np.ndarray | None = None,
 ) -> tuple[float, float] | None:
     """The window ``(s_start_m, length_m)`` around the intervals ``changed`` (N,) bool
     of a closed lap of N intervals of ``ds_m`` metres: from ``lead_m`` before the
@@ -211,7 +239,14 @@ def window_around(
     ``min_length_m`` long.  Changes in several places are covered by one window, the
     shortest arc of the lap that holds them all (it may cross the start line, and
     then starts at a negative s).  None when nothing changed or the window would
-    cover more than ``max_share`` of the lap."""
+    cover more than ``max_share`` of the lap.
+
+    With ``entry_slack`` (N,) bool (intervals where the plan does not brake, so a
+    car can brake there instead), the window starts SLACK_MARGIN_M before the last
+    such interval ahead of it if its first interval is none; with ``exit_slack``
+    (N,) bool (where the plan brakes or is held at its top speed, so a car that is
+    slower catches up), it ends SLACK_MARGIN_M after the first such interval behind
+    the change if its tail holds none (see SLACK_MARGIN_M)."""
     changed = np.asarray(changed, dtype=bool)
     n = changed.size
     idx = np.flatnonzero(changed)
@@ -224,10 +259,38 @@ def window_around(
     last = int(idx[j])
     extent_m = (((last - first) % n) + 1) * ds_m
     length_m = max(min_length_m, lead_m + extent_m + tail_m)
+    s_start = first * ds_m - lead_m
+    margin = int(np.ceil(SLACK_MARGIN_M / ds_m))
+    if entry_slack is not None:
+        k0 = int(np.floor(s_start / ds_m))  # the window's first interval (may be < 0)
+        # the entry itself must have room: within a braking zone at the limit a car
+        # cannot brake earlier for the patch, wherever the lead has slack behind it
+        back = _steps_to(np.asarray(entry_slack, dtype=bool), k0, 1, -1)
+        if back is not None and back > 0:
+            s_start -= (back + margin) * ds_m
+            length_m += (back + margin) * ds_m
+    if exit_slack is not None:
+        k_end = int(np.ceil((s_start + length_m) / ds_m))  # one past the last interval
+        tail = (k_end - 1 - last) % n
+        ahead = _steps_to(np.asarray(exit_slack, dtype=bool), k_end - 1, tail, +1)
+        if ahead is not None and ahead > 0:
+            length_m += (ahead + margin) * ds_m
     if length_m > max_share * n * ds_m:
         return None
-    s_start = first * ds_m - lead_m
     return float(s_start), float(length_m)
+
+
+def _steps_to(mask: np.ndarray, k: int, span: int, step: int) -> int | None:
+    """How many intervals beyond interval ``k`` (cyclic), in direction ``step``, the
+    nearest ``mask`` interval lies: 0 when one of the ``span`` intervals from ``k``
+    back against ``step`` (the window's lead or tail) already is one; None when
+    none is anywhere on the lap."""
+    n = mask.size
+    if span > 0 and mask[(k - step * np.arange(span)) % n].any():
+        return 0
+    ahead = mask[(k + step * np.arange(1, n + 1)) % n]
+    hits = np.flatnonzero(ahead)
+    return int(hits[0]) + 1 if hits.size else None
 
 
 def make_window(nlp: CollocationNLP, s_start_m: float, length_m: float) -> Window:

@@ -41,6 +41,24 @@ def _inside(planner: Planner, info: dict) -> tuple[int, np.ndarray]:
     return k0, (np.arange(n) - k0) % n < info["m"]
 
 
+def _lead(planner: Planner, plan, info: dict, s_patch: float) -> float:
+    """The lead [m] of the automatic window ``info`` before the 25 m patch at
+    ``s_patch``: 150 m, or more where that entry fell in one of ``plan``'s braking
+    zones; then the window starts SLACK_MARGIN_M before an interval where the plan
+    does not brake (:func:`seqlap.window.window_around`)."""
+    from seqlap.window import SLACK_AX_MPS2, SLACK_MARGIN_M
+
+    ds, n = planner.nlp.ds_m, planner.nlp.n_intervals
+    lead = (s_patch - info["s_start_m"]) % planner.track.length_m
+    assert lead > 150.0
+    if lead >= 150.0 + 2 * 25.0 + ds:
+        k_default = round((s_patch - 25.0 - 150.0) / ds) % n
+        k_room = round((info["s_start_m"] + SLACK_MARGIN_M) / ds) % n
+        assert plan.ax_mps2[k_default] < -SLACK_AX_MPS2  # the default entry braked
+        assert plan.ax_mps2[k_room] >= -SLACK_AX_MPS2
+    return lead
+
+
 def test_window_replan_is_feasible_and_only_changes_the_window(planned) -> None:
     planner, first, patch, s_patch = planned
     _back_to(planner, first)
@@ -157,6 +175,41 @@ def test_an_automatic_window_covers_the_change_with_lead_and_tail() -> None:
     assert window_around(changed, 10.0, max_share=0.5) is None
 
 
+def test_an_automatic_window_reaches_to_where_the_plan_has_slack() -> None:
+    """An entry without slack (in a braking zone) or a tail without it (on full
+    throttle below the top speed throughout) moves to SLACK_MARGIN_M beyond the
+    nearest interval that has it."""
+    from seqlap.window import SLACK_MARGIN_M, plan_slack
+
+    n, ds = 1000, 1.0
+    changed = np.zeros(n, dtype=bool)
+    changed[100:103] = True
+    base = window_around(changed, ds)
+    assert base == (-50.0, 500.0)  # intervals 950 .. 449 (across the start line)
+    everywhere = np.ones(n, dtype=bool)
+    assert window_around(changed, ds, entry_slack=everywhere, exit_slack=everywhere) == base
+    nowhere = np.zeros(n, dtype=bool)  # no slack on the lap: nothing to reach for
+    assert window_around(changed, ds, entry_slack=nowhere, exit_slack=nowhere) == base
+    entry = nowhere.copy()
+    entry[900] = True  # 50 intervals before the window's first
+    exit_ = nowhere.copy()
+    exit_[600] = True  # 151 after its last
+    start, length = window_around(changed, ds, max_share=0.9, entry_slack=entry, exit_slack=exit_)
+    assert start == -50.0 - 50 - SLACK_MARGIN_M  # from 30 m before interval 900
+    assert start + length == 600 + 1 + SLACK_MARGIN_M  # to 30 m after interval 600
+    # reaching for it would cover too much of the lap: the full lap
+    assert window_around(changed, ds, max_share=0.7, exit_slack=exit_) is not None  # 681 m
+    assert window_around(changed, ds, max_share=0.6, exit_slack=exit_) is None
+    # slack at the entry or inside the tail: as without
+    exit_[600] = False
+    entry[950] = exit_[300] = True
+    assert window_around(changed, ds, entry_slack=entry, exit_slack=exit_) == base
+    # the masks from a plan: braking, or held at the top speed, is slack at an exit
+    slack = plan_slack(np.array([-2.0, 0.0, 1.0, 1.0]), np.array([30.0, 30.0, 30.0, 69.8]), 70.0)
+    assert slack["entry_slack"].tolist() == [False, True, True, True]
+    assert slack["exit_slack"].tolist() == [True, False, False, True]
+
+
 def test_replan_with_an_automatic_window(planned) -> None:
     planner, first, patch, s_patch = planned
     _back_to(planner, first)
@@ -171,8 +224,7 @@ def test_replan_with_an_automatic_window(planned) -> None:
     info = sol.stats["window"]
     assert info["auto"] and "full_lap" not in info
     # the window holds the patch, 150 m of lead before it and at least 300 m after it
-    lead = (s_patch - info["s_start_m"]) % planner.track.length_m
-    assert 150.0 < lead < 150.0 + 2 * 25.0 + planner.nlp.ds_m
+    lead = _lead(planner, first, info, s_patch)
     assert info["m"] * planner.nlp.ds_m - lead >= 300.0
     # the same lap as a window placed by hand there
     _back_to(planner, first)
@@ -221,8 +273,7 @@ def test_a_full_lap_replan_solves_the_window_around_a_local_change_first(
     info = sol.stats["window_first"]
     assert info["status"] == "optimal" and info["iterations"] > 0
     # the automatic window around the patch (150 m of lead before it)
-    lead = (s_patch - info["s_start_m"]) % track.length_m
-    assert 150.0 < lead < 150.0 + 2 * 25.0 + staged.nlp.ds_m
+    _lead(staged, own, info, s_patch)
     # then the full lap: optimal on the whole lap, the same lap as at once
     assert sol.status == "optimal" and sol.max_violation <= 1e-6
     assert sol.lap_time_s == pytest.approx(at_once.lap_time_s, abs=1e-3)
