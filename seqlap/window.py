@@ -64,7 +64,8 @@ AUTO_MIN_LENGTH_M = 500.0
 #: is replanned (a window that long saves little and pins more).
 AUTO_MAX_SHARE = 0.5
 #: How far [m] an automatic window reaches beyond the nearest interval where the
-#: plan has slack, when its lead or tail has none (:func:`window_around`).  An end
+#: plan has slack, when its first interval or its tail has none
+#: (:func:`window_around`).  An end
 #: pinned where the car cannot deviate from the plan is out of reach: an entry in
 #: the middle of a braking zone at the grip limit leaves no room to brake for a
 #: patch, an exit on full throttle below the top speed none to make up lost speed.
