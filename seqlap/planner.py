@@ -895,7 +895,8 @@ class Planner:
         return again, res.solve_time_s + again.solve_time_s, warm
 
     def _attempt(self, res: Any) -> dict[str, Any]:
-        """What an SQP solve that did not converge did (for ``stats``)."""
+        """What an SQP solve that was not the answer did (for ``stats``): one that
+        did not converge, or a warm one solved again from the guess."""
         return {
             "solver": "sqp",
             "qp": self.qp_name,

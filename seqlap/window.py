@@ -284,8 +284,8 @@ def window_around(
 def _steps_to(mask: np.ndarray, k: int, span: int, step: int) -> int | None:
     """How many intervals beyond interval ``k`` (cyclic), in direction ``step``, the
     nearest ``mask`` interval lies: 0 when one of the ``span`` intervals from ``k``
-    back against ``step`` (the window's lead or tail) already is one; None when
-    none is anywhere on the lap."""
+    back against ``step`` (the window's first interval, or its tail) already is
+    one; None when none is anywhere on the lap."""
     n = mask.size
     if span > 0 and mask[(k - step * np.arange(span)) % n].any():
         return 0
