@@ -284,7 +284,7 @@ def replan_rows(
             rows.append(_quality(row, prob.nlp, r.w, p1, cold.w))
             if start is first or span is None:
                 # a planner solves no window first from IPOPT's multipliers
-                # (seqlap.planner.Planner._window_first_span says why), nor for a
+                # (seqlap.planner.Planner._window_first_spans says why), nor for a
                 # change all over the lap
                 continue
             planner = prob.planner(name)

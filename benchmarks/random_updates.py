@@ -27,6 +27,11 @@ reaches beyond it) or ends ``infeasible`` (its pinned exit cannot be reached) is
 followed by a full-lap replan, as a planning stack would do; both are counted, and
 the time reported for that update is the two together.
 
+With ``--circles K`` each update is K such circles at once (drawn one after the
+other from the same random stream, so ``--circles 1`` is the default run): changes
+in places far apart, which a full-lap replan meets with a window around each
+first (:func:`seqlap.window.windows_around`).
+
 With ``--window auto`` the planner places each window itself
 (``Planner.replan(..., window="auto")``: from 150 m before the intervals whose
 friction changed to at least 300 m after them) and replans the full lap when that
@@ -113,6 +118,13 @@ def main(argv: list[str] | None = None) -> int:
         "not from a replan of the window around the change first",
     )
     parser.add_argument(
+        "--circles",
+        type=int,
+        default=1,
+        metavar="K",
+        help="random circles per update (default 1); with K > 1 not with --window LENGTH",
+    )
+    parser.add_argument(
         "--fallback",
         action="store_true",
         help="let a failed SQP replan fall back to IPOPT (counted separately); default off, "
@@ -121,6 +133,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not Path(args.track).is_file():
         print(f"random_updates: {args.track} not found", file=sys.stderr)
+        return 2
+    if args.circles < 1 or (args.circles > 1 and args.window not in (0.0, "auto")):
+        print(
+            f"random_updates: --circles {args.circles}: give K >= 1, and K = 1 with "
+            "--window LENGTH (its window is placed around one circle)",
+            file=sys.stderr,
+        )
         return 2
     rng = np.random.default_rng(args.seed)
     rng_lead = np.random.default_rng(args.seed + 1)  # window placements: the same circles
@@ -151,14 +170,15 @@ def main(argv: list[str] | None = None) -> int:
     times, failures, fallbacks, gaps = [], 0, 0, []
     windows_unused = 0  # refused, infeasible or sliding: replanned on the full lap
     for i in range(1, args.updates + 1):
-        patch = random_patch(track, rng)
+        patches = [random_patch(track, rng) for _ in range(args.circles)]
+        patch = patches[0]
         window = None
         if args.window == "auto":
             window = "auto"
         elif args.window > 0:
             lead = rng_lead.uniform(0.1, 0.9) * args.window
             window = (track.nearest_s(patch.x_m, patch.y_m) - lead, args.window)
-        sol = planner.replan([patch], window=window)
+        sol = planner.replan(patches, window=window)
         t = float(sol.stats["total_time_s"])
         note = ""
         if window == "auto":
@@ -181,14 +201,18 @@ def main(argv: list[str] | None = None) -> int:
         ok = sol.status in CONVERGED
         failures += not ok
         fallbacks += "fallback_from" in sol.stats
+        circles = ", ".join(
+            f"({c.x_m:7.1f}, {c.y_m:7.1f}) r {c.radius_m:4.1f} m mu {c.mu:.2f}" for c in patches
+        )
         line = (
-            f"{i:3d} circle ({patch.x_m:7.1f}, {patch.y_m:7.1f}) r {patch.radius_m:4.1f} m "
-            f"mu {patch.mu:.2f}: {sol.solver:5s} {sol.status:14s} lap {sol.lap_time_s:8.3f} s "
-            f"{sol.iterations:4d} it {t:6.2f} s"
+            f"{i:3d} circle{'s' if len(patches) > 1 else ''} {circles}: {sol.solver:5s} "
+            f"{sol.status:14s} lap {sol.lap_time_s:8.3f} s {sol.iterations:4d} it {t:6.2f} s"
         )
         if "window_first" in sol.stats:
             first_win = sol.stats["window_first"]
-            line += f" (after {first_win['iterations']} it on the window, {first_win['status']})"
+            k = len(first_win.get("windows", [first_win]))
+            where = "the window" if k == 1 else f"{k} windows"
+            line += f" (after {first_win['iterations']} it on {where}, {first_win['status']})"
         if window == "auto":
             line += note
         elif window is not None:

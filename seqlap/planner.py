@@ -304,8 +304,12 @@ class Planner:
             holds the window, its status, iterations and time (counted in
             ``solve_time_s``; the solution's ``iterations`` are the full lap's).
             A window that does not converge leaves the full lap to start from the
-            plan.  With ``max_time_s`` in ``solver_options`` the window and the
-            full lap share it: the full lap gets what the window left.  Measured
+            plan.  Changes far apart get a window each
+            (:func:`seqlap.window.windows_around`), solved in turn, each from
+            the lap with the ones before it stitched in; ``stats["window_first"]``
+            then sums their iterations and times and lists them in ``windows``.
+            With ``max_time_s`` in ``solver_options`` the windows and the
+            full lap share it: the full lap gets what the windows left.  Measured
             on 50 random Berlin circles in a row (``benchmarks/random_updates.py``):
             see the README's *Results* and ``docs/HISTORY.md`` (stop 30).
     """
@@ -588,29 +592,41 @@ class Planner:
             st.solve_time_s, t_start,
         )  # fmt: skip
 
-    def _stitched_window(self, params, window, win: Any = None) -> _Stitched:
-        """One window from the last plan, stitched into the lap; not solved (the
-        plan kept, ``stats["reason"]`` says why) when a wheel has no grip somewhere
-        or the update breaks the plan's rows outside the window."""
+    def _stitched_window(
+        self,
+        params,
+        window,
+        win: Any = None,
+        *,
+        base: tuple[np.ndarray, np.ndarray | None] | None = None,
+        outside: bool = True,
+    ) -> _Stitched:
+        """One window from the last plan, or from ``base`` (w (n_w,), lam_g (n_g,):
+        the last plan with other windows stitched in), stitched into that lap; not
+        solved (the lap kept, ``stats["reason"]`` says why) when a wheel has no grip
+        somewhere or, with ``outside``, the update breaks the plan's rows outside
+        the window (a window first is only the full lap's start: no check)."""
         last = self._last
+        base_w, base_lam = (last.w, last.lam_g) if base is None else base
         reason = self._no_grip_reason(params)
         if reason is None:
             win, solver = self._window_solver(window, win)
-            reason = self._outside_reason(win, params, last)
+            if outside:
+                reason = self._outside_reason(win, params, last)
         if reason is not None:
             # the stitched lap keeps the gripless points, wherever they are
             log.info("infeasible: %s", reason)
-            lam_g = np.zeros(self.nlp.n_g) if last.lam_g is None else last.lam_g
-            return _Stitched(_NOT_RUN, last.w, lam_g, {"reason": reason}, 0.0)
+            lam_g = np.zeros(self.nlp.n_g) if base_lam is None else base_lam
+            return _Stitched(_NOT_RUN, base_w, lam_g, {"reason": reason}, 0.0)
         p_win = win.params(params)
-        w0, lam0 = win.start(last.w, last.lam_g)
+        w0, lam0 = win.start(base_w, base_lam)
         if self.solver_name == "sqp":
             # the plan can lead the window into a spin or a slide as it can the full
             # lap: then once more from the initial guess inside it, its ends still
             # pinned (outside the window the line is the plan's, within its slip)
             res, solve_time_s, warm = self._sqp_retrying(
                 solver, p_win, w0, lam0, "window",
-                lambda: win.start_inside(last.w, initial_guess(self.nlp, params)),
+                lambda: win.start_inside(base_w, initial_guess(self.nlp, params)),
                 astray=lambda r: _window_astray(r, self._slides(r.w, last.beta_rad, win.nlp)),
             )  # fmt: skip
             stats: dict[str, Any] = _sqp_stats(res)
@@ -632,7 +648,7 @@ class Planner:
                 lam_x_new[win.blocks[: win.m]] = np.asarray(res.lam_x).reshape(-1, nb)[: win.m]
                 lam_x_new = lam_x_new.ravel()
             stats["lam_x"] = lam_x_new
-        w, lam_g = win.stitch(last.w, last.lam_g, res.w, res.lam_g)
+        w, lam_g = win.stitch(base_w, base_lam, res.w, res.lam_g)
         stats["window"] = {"s_start_m": win.s_start_m, "length_m": win.length_m, "m": win.m}
         return _Stitched(res, w, lam_g, stats, solve_time_s)
 
@@ -662,32 +678,47 @@ class Planner:
         )
 
     def _run_warm(self, params, *, fit_time_s: float, t_start: float) -> Solution:
-        """A warm full-lap replan from the last plan, through the window around the
-        change first where :meth:`_window_first_span` places one (see ``window_first``)."""
+        """A warm full-lap replan from the last plan, through the windows around the
+        changes first where :meth:`_window_first_spans` places them (see
+        ``window_first``): each from the lap with the windows before it stitched in;
+        one that does not converge, or whose line slides, is left out."""
         last = self._last
-        span = self._window_first_span(params)
-        if span is None:
+        spans = self._window_first_spans(params)
+        if spans is None:
             return self._run(params, last.w, last.lam_g, fit_time_s=fit_time_s, t_start=t_start)
-        windowed = self._stitched_window(params, span)
-        start = windowed if windowed.status in CONVERGED else last
-        slides = self._slides(windowed.w, last.beta_rad) if start is windowed else None
-        if slides is not None:
-            log.info("%s; the full lap starts from the plan", slides)
-            windowed.stats["reason"], start = slides, last
+        from seqlap.window import make_window
+
+        wins = [make_window(self.nlp, *span) for span in spans]
+        start: tuple[np.ndarray, np.ndarray | None] = (last.w, last.lam_g)
+        reports: list[dict[str, Any]] = []
+        window_time_s = 0.0
+        for span, win in zip(spans, wins, strict=True):
+            windowed = self._stitched_window(params, span, win, base=start, outside=False)
+            window_time_s += windowed.solve_time_s
+            slides = None
+            if windowed.status in CONVERGED:
+                slides = self._slides(windowed.w, last.beta_rad)
+                if slides is None:
+                    start = (windowed.w, windowed.lam_g)
+                else:
+                    log.info("%s; the full lap keeps the plan there", slides)
+                    windowed.stats["reason"] = slides
+            info = _window_report(
+                span, windowed.status, windowed.res.iterations, windowed.solve_time_s,
+                windowed.stats,
+            )  # fmt: skip
+            if "reason" in windowed.stats:
+                info["reason"] = windowed.stats["reason"]
+            reports.append(info)
         limit = self._solver.options.max_time_s
         full = self._run(
-            params, start.w, start.lam_g, fit_time_s=fit_time_s, t_start=t_start,
-            max_time_s=None if limit is None else max(0.0, limit - windowed.solve_time_s),
+            params, start[0], start[1], fit_time_s=fit_time_s, t_start=t_start,
+            max_time_s=None if limit is None else max(0.0, limit - window_time_s),
         )  # fmt: skip
-        info = _window_report(
-            span, windowed.status, windowed.res.iterations, windowed.solve_time_s, windowed.stats
-        )
-        if "reason" in windowed.stats:
-            info["reason"] = windowed.stats["reason"]
         return replace(
             full,
-            stats={**full.stats, "window_first": info},
-            solve_time_s=full.solve_time_s + windowed.solve_time_s,
+            stats={**full.stats, "window_first": _windows_report(reports)},
+            solve_time_s=full.solve_time_s + window_time_s,
         )
 
     def _slides(self, w: np.ndarray, beta_plan_rad: np.ndarray, nlp: Any = None) -> str | None:
@@ -703,15 +734,17 @@ class Planner:
             f"plan's {beta_plan:.2f} rad)"
         )
 
-    def _window_first_span(self, params: np.ndarray) -> tuple[float, float] | None:
-        """The window (s_start_m, length_m) a warm full-lap replan solves first: the
-        automatic window around the intervals whose friction changed
-        (:func:`seqlap.window.window_around`), where the plan violates the new
-        friction's rows there.  None (the full lap at once) without
-        ``window_first``, with IPOPT, after :meth:`adopt` (the plan's friction is
-        not known), when nothing changed or the change spans too much of the lap,
-        when the plan breaks the new rows by at most ``WINDOW_FIRST_MIN_VIOLATION``
-        (it is a good start as it is), and when its multipliers are IPOPT's (see
+    def _window_first_spans(self, params: np.ndarray) -> list[tuple[float, float]] | None:
+        """The windows [(s_start_m, length_m), ...] a warm full-lap replan solves
+        first: one around each group of intervals whose friction changed
+        (:func:`seqlap.window.windows_around`, with the plan's slack at their ends)
+        where the plan violates the new friction's rows there (by more than
+        ``WINDOW_FIRST_MIN_VIOLATION``: elsewhere the plan is a good start as it
+        is).  None (the full lap at once) without ``window_first``, with IPOPT,
+        after :meth:`adopt` (the plan's friction is not known), when nothing
+        changed, when the windows together would cover more than
+        ``seqlap.window.AUTO_MAX_SHARE`` of the lap, when the plan meets the new
+        rows in all of them, and when its multipliers are IPOPT's (see
         :meth:`_accept`).  Stitched next to the window's, IPOPT's interior-point
         multipliers misled the full lap: on Berlin (wet apex, from IPOPT's cold
         plan made the planner's own by a replan of no change) about 700 rows with
@@ -722,13 +755,23 @@ class Planner:
         active only where its distance to the bound is below its multiplier
         mended that case, 3 iterations, but sent the oil spot's replan from
         IPOPT's plan to a local optimum 0.67 s slower: not adopted.)"""
+        from seqlap.window import plan_slack, window_intervals, windows_around
+
         if not self.window_first or self.solver_name != "sqp" or self._ipopt_duals:
             return None
-        span, _, changed = self._auto_span(params)
-        if span is None:
+        changed = self._changed_intervals(params)
+        if changed is None or not changed.any():
             return None
-        viol = self.nlp.interval_violation(self._last.w, params)
-        return span if np.any(viol[changed] > WINDOW_FIRST_MIN_VIOLATION) else None
+        last = self._last
+        slack = plan_slack(last.ax_mps2, last.v_mps, self.vehicle.v_max_mps)
+        spans = windows_around(changed, self.nlp.ds_m, **slack)
+        if spans is None:
+            return None
+        viol = self.nlp.interval_violation(last.w, params)
+        broken = changed & (viol > WINDOW_FIRST_MIN_VIOLATION)
+        n = self.nlp.n_intervals
+        spans = [s for s in spans if np.any(broken & window_intervals(s, self.nlp.ds_m, n))]
+        return spans or None
 
     def _auto_span(
         self, params: np.ndarray
@@ -777,7 +820,9 @@ class Planner:
         bad = np.flatnonzero(changed & (viol > tol))
         if bad.size == 0:
             return None
-        runs = _circular_runs(bad, self.nlp.n_intervals)
+        from seqlap.window import circular_runs
+
+        runs = circular_runs(bad, self.nlp.n_intervals)
         ds = self.nlp.ds_m
         where = ", ".join(
             f"s = {a * ds:.1f}-{(b + 1) * ds:.1f} m" + (" (across the start line)" if a > b else "")
@@ -978,15 +1023,17 @@ def _window_report(
     return info
 
 
-def _circular_runs(indices: np.ndarray, n: int) -> list[tuple[int, int]]:
-    """Runs of consecutive interval indices (sorted, in 0..n-1) as (first, last), on a
-    closed lap: a run through the start line is one, its first index above its last."""
-    runs: list[list[int]] = []
-    for i in indices.tolist():
-        if runs and i == runs[-1][1] + 1:
-            runs[-1][1] = i
-        else:
-            runs.append([i, i])
-    if len(runs) > 1 and runs[0][0] == 0 and runs[-1][1] == n - 1:
-        runs[0][0] = runs.pop()[0]
-    return [(a, b) for a, b in runs]
+def _windows_report(reports: list[dict[str, Any]]) -> dict[str, Any]:
+    """``stats["window_first"]``: the one window's report (:func:`_window_report`),
+    or for several their reports in ``windows`` with the iterations and time [s]
+    summed and the status of the first that was not ``optimal`` (else
+    ``optimal``)."""
+    if len(reports) == 1:
+        return reports[0]
+    status = next((r["status"] for r in reports if r["status"] != "optimal"), "optimal")
+    return {
+        "status": status,
+        "iterations": sum(r["iterations"] for r in reports),
+        "solve_time_s": sum(r["solve_time_s"] for r in reports),
+        "windows": reports,
+    }

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -281,6 +282,57 @@ def window_around(
     return float(s_start), float(length_m)
 
 
+def windows_around(
+    changed: np.ndarray, ds_m: float, **placement: Any
+) -> list[tuple[float, float]] | None:
+    """Disjoint windows ``[(s_start_m, length_m), ...]``, in lap order, one around
+    each group of the intervals ``changed`` (N,) bool: each group's window is
+    :func:`window_around`'s for it alone (``placement`` are its keyword arguments),
+    and groups whose windows would share an interval are one group.  Changes in
+    places far apart (two patches on opposite sides of the lap) so get a window
+    each, where one window would span the lap between them.  None when nothing
+    changed or the windows together cover more than ``max_share`` of the lap."""
+    changed = np.asarray(changed, dtype=bool)
+    n = changed.size
+    runs = circular_runs(np.flatnonzero(changed), n)
+    if not runs:
+        return None
+    groups = []
+    for a, b in runs:
+        mask = np.zeros(n, dtype=bool)
+        mask[(a + np.arange((b - a) % n + 1)) % n] = True
+        groups.append(mask)
+    max_share = placement.get("max_share", AUTO_MAX_SHARE)
+    while True:
+        spans = [window_around(g, ds_m, **placement) for g in groups]
+        if any(span is None for span in spans):
+            return None
+        cover = [window_intervals(span, ds_m, n) for span in spans]
+        pair = next(
+            ((i, j) for i in range(len(groups)) for j in range(i + 1, len(groups))
+             if np.any(cover[i] & cover[j])),
+            None,
+        )  # fmt: skip
+        if pair is None:
+            break
+        i, j = pair
+        groups[i] = groups[i] | groups.pop(j)
+    if sum(length for _, length in spans) > max_share * n * ds_m:
+        return None
+    order = np.argsort([np.flatnonzero(g)[0] for g in groups])
+    return [spans[i] for i in order]
+
+
+def window_intervals(span: tuple[float, float], ds_m: float, n: int) -> np.ndarray:
+    """(n,) mask of the lap intervals a window ``span`` (s_start_m, length_m) holds,
+    its exit block included (where :func:`make_window` would round it to)."""
+    k0 = int(np.rint(span[0] / ds_m))
+    m = int(np.ceil(span[1] / ds_m - 1e-9))
+    mask = np.zeros(n, dtype=bool)
+    mask[(k0 + np.arange(m + 1)) % n] = True
+    return mask
+
+
 def _steps_to(mask: np.ndarray, k: int, span: int, step: int) -> int | None:
     """How many intervals beyond interval ``k`` (cyclic), in direction ``step``, the
     nearest ``mask`` interval lies: 0 when one of the ``span`` intervals from ``k``
@@ -354,3 +406,17 @@ def make_window(nlp: CollocationNLP, s_start_m: float, length_m: float) -> Windo
         _nlp_cache={},
     )
     return Window(full=nlp, k0=k0, m=m, blocks=blocks, nlp=sub)
+
+
+def circular_runs(indices: np.ndarray, n: int) -> list[tuple[int, int]]:
+    """Runs of consecutive interval indices (sorted, in 0..n-1) as (first, last), on a
+    closed lap: a run through the start line is one, its first index above its last."""
+    runs: list[list[int]] = []
+    for i in indices.tolist():
+        if runs and i == runs[-1][1] + 1:
+            runs[-1][1] = i
+        else:
+            runs.append([i, i])
+    if len(runs) > 1 and runs[0][0] == 0 and runs[-1][1] == n - 1:
+        runs[0][0] = runs.pop()[0]
+    return [(a, b) for a, b in runs]

@@ -11,9 +11,9 @@ import pytest
 
 from seqlap.errors import InputError
 from seqlap.friction import CirclePatch, FrictionMap
-from seqlap.planner import WINDOW_FIRST_MIN_VIOLATION, Planner, _circular_runs
+from seqlap.planner import WINDOW_FIRST_MIN_VIOLATION, Planner
 from seqlap.track import Track
-from seqlap.window import make_window, window_around
+from seqlap.window import circular_runs, make_window, window_around, windows_around
 
 
 @pytest.fixture(scope="module")
@@ -210,6 +210,25 @@ def test_an_automatic_window_reaches_to_where_the_plan_has_slack() -> None:
     assert slack["exit_slack"].tolist() == [True, False, False, True]
 
 
+def test_changes_far_apart_get_a_window_each() -> None:
+    changed = np.zeros(200, dtype=bool)  # a lap of 2000 m
+    assert windows_around(changed, 10.0) is None
+    changed[[40, 41, 150]] = True  # s = 400-420 m and 1500 m
+    # each its own window_around: 150 m before it, 500 m long
+    assert windows_around(changed, 10.0) == [(250.0, 500.0), (1350.0, 500.0)]
+    # together more than max_share of the lap: the full lap
+    assert windows_around(changed, 10.0, max_share=0.45) is None
+    # windows that would share an interval are one, over both changes
+    changed[150] = False
+    changed[70] = True
+    assert windows_around(changed, 10.0) == [window_around(changed, 10.0)] == [(250.0, 760.0)]
+    # a change through the start line is one group, its window starts before it
+    changed[:] = False
+    changed[[0, 1, 199]] = True
+    ((start, length),) = windows_around(changed, 10.0)
+    assert (start % 2000.0, length) == (1840.0, 500.0)
+
+
 def test_replan_with_an_automatic_window(planned) -> None:
     planner, first, patch, s_patch = planned
     _back_to(planner, first)
@@ -307,6 +326,48 @@ def test_a_full_lap_replan_solves_the_window_around_a_local_change_first(
     assert again.status == "optimal" and again.stats["window_first"]["status"] == "optimal"
 
 
+def test_a_full_lap_replan_solves_a_window_around_each_of_two_changes_first(
+    planned, monkeypatch
+) -> None:
+    """Two patches far apart: a window around each (the second from the lap with
+    the first stitched in), then the full lap, to the same lap as at once."""
+    import seqlap.window
+
+    ipopt, _, _, _ = planned
+    track = ipopt.track
+    n = track.n_points
+    patch = [
+        CirclePatch(float(track.x_m[k]), float(track.y_m[k]), 25.0, 0.6)
+        for k in (n // 3, n // 3 + n // 2)
+    ]
+    # windows short enough for two on the example's 1300 m lap (no slack rule)
+    short = windows_around
+    monkeypatch.setattr(
+        seqlap.window,
+        "windows_around",
+        lambda changed, ds_m, **_: short(changed, ds_m, lead_m=100.0, tail_m=150.0,
+                                         min_length_m=250.0),
+    )  # fmt: skip
+    staged = Planner(track, "devbot", 1.0)
+    own = staged.solve()
+    direct = Planner(track, "devbot", 1.0, window_first=False)
+    direct.adopt(own, friction=1.0)
+    at_once = direct.replan(patch)
+    sol = staged.replan(patch)
+    info = sol.stats["window_first"]
+    first, second = info["windows"]
+    assert [first["status"], second["status"], info["status"]] == ["optimal"] * 3
+    assert first["s_start_m"] < second["s_start_m"]
+    assert info["iterations"] == first["iterations"] + second["iterations"] > 0
+    assert (
+        sol.solve_time_s
+        > info["solve_time_s"]
+        == pytest.approx(first["solve_time_s"] + second["solve_time_s"])
+    )
+    assert sol.status == at_once.status == "optimal" and sol.max_violation <= 1e-6
+    assert sol.lap_time_s == pytest.approx(at_once.lap_time_s, abs=1e-3)
+
+
 def test_the_window_first_and_the_full_lap_share_a_deadline(planned) -> None:
     ipopt, _, patch, _ = planned
     plan = Planner(ipopt.track, "devbot", 1.0).solve()
@@ -346,9 +407,9 @@ def test_total_time_counts_the_finished_solution(planned, monkeypatch) -> None:
 
 
 def test_violated_stretches_are_runs_on_a_closed_lap() -> None:
-    assert _circular_runs(np.array([0, 1, 5, 6, 9]), 10) == [(9, 1), (5, 6)]
-    assert _circular_runs(np.array([3]), 10) == [(3, 3)]
-    assert _circular_runs(np.arange(10), 10) == [(0, 9)]
+    assert circular_runs(np.array([0, 1, 5, 6, 9]), 10) == [(9, 1), (5, 6)]
+    assert circular_runs(np.array([3]), 10) == [(3, 3)]
+    assert circular_runs(np.arange(10), 10) == [(0, 9)]
 
 
 def test_window_needs_a_plan_and_a_sane_length(planned) -> None:
@@ -554,7 +615,7 @@ def test_a_window_that_ends_infeasible_without_a_slide_is_not_solved_again(
     ipopt, _, patch, _ = planned
     sqp = Planner(ipopt.track, "devbot", 1.0, fallback=False)
     assert sqp.solve().status == "optimal"  # a plan of its own: a window first
-    span = sqp._window_first_span(sqp._fit(sqp.friction.patched(patch))[0])
+    (span,) = sqp._window_first_spans(sqp._fit(sqp.friction.patched(patch))[0])
     _, solver = sqp._window_solver(span)
     real = solver.solve
     starts = []
@@ -587,7 +648,7 @@ def test_a_window_whose_line_slides_is_solved_again_from_the_guess_inside_it(
     ipopt, _, patch, _ = planned
     sqp = Planner(ipopt.track, "devbot", 1.0, fallback=False)
     assert sqp.solve().status == "optimal"  # a plan of its own: a window first
-    span = sqp._window_first_span(sqp._fit(sqp.friction.patched(patch))[0])
+    (span,) = sqp._window_first_spans(sqp._fit(sqp.friction.patched(patch))[0])
     assert span is not None  # the patch breaks the plan's rows: a window first
     win, solver = sqp._window_solver(span)
     real = solver.solve
