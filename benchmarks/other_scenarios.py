@@ -3,11 +3,12 @@
 ``benchmarks/scenarios/*.json`` (the format of ``shared/data/scenarios/README.md``)
 were written to check the planner where the shared scenarios do not reach: a wet
 circle at the tightest corner of five other circuits, a circle over the start line,
-a polygon across the track together with a small change of every mu, and a patch on
-a friction map.  For each scenario the SQP plans the first friction cold (default
-settings, ds = 3 m), then replans the update on the full lap (the planner's
-default: the window around a local change first where the plan breaks the new
-rows, ``window_first``), from the same plan on the full lap from the plan itself
+a polygon across the track together with a small change of every mu, a patch on
+a friction map, and (since stop 35) two circles on opposite sides of Berlin.
+For each scenario the SQP plans the first friction cold (default settings,
+ds = 3 m), then replans the update on the full lap (the planner's default: the
+window around each local change first where the plan breaks the new rows,
+``window_first``), from the same plan on the full lap from the plan itself
 (``window_first`` off), and with ``window="auto"``; ``--cold-check`` also solves
 the updated problem cold with IPOPT (minutes per long circuit) and prints the laps'
 differences to it.
@@ -35,7 +36,11 @@ def _replan_cell(sol) -> str:
     window = sol.stats.get("window") or {}
     where = f"window {window['length_m']:.0f} m" if "length_m" in window else "full lap"
     if "window_first" in sol.stats:
-        where += f" after {sol.stats['window_first']['iterations']} it on the window"
+        first = sol.stats["window_first"]
+        k = len(first.get("windows", [first]))
+        where += f" after {first['iterations']} it on " + (
+            "the window" if k == 1 else f"{k} windows"
+        )
     time_s = sol.stats["total_time_s"]
     return f"{sol.status}, {sol.iterations} it, {time_s:.2f} s, {sol.lap_time_s:.4f} s ({where})"
 

@@ -287,8 +287,7 @@ def _cmd_replan(args: argparse.Namespace) -> int:
                 f"seqlap: replan {sol.status}, lap time {sol.lap_time_s:.3f} s "
                 f"({sol.lap_time_s - first.lap_time_s:+.3f} s), {sol.iterations} iterations"
                 + (
-                    f" after {sol.stats['window_first']['iterations']} on the window around "
-                    "the change, "
+                    _window_first_note(sol.stats["window_first"])
                     if "window_first" in sol.stats
                     else ", "
                 )
@@ -427,6 +426,13 @@ def _make_planner(args: argparse.Namespace, track_path: str | None, friction: An
         fallback=not args.no_fallback,
         window_first=not getattr(args, "no_window_first", False),
     )
+
+
+def _window_first_note(info: dict[str, Any]) -> str:
+    """How many iterations the windows first took, for the replan's message."""
+    k = len(info.get("windows", [info]))
+    where = "the window around the change" if k == 1 else f"{k} windows around the changes"
+    return f" after {info['iterations']} on {where}, "
 
 
 def _finish(summary: dict[str, Any], args: argparse.Namespace, statuses: list[str]) -> int:
