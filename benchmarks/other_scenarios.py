@@ -34,7 +34,9 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 def _replan_cell(sol) -> str:
     window = sol.stats.get("window") or {}
-    where = f"window {window['length_m']:.0f} m" if "length_m" in window else "full lap"
+    where = "full lap"
+    if window and "full_lap" not in window:
+        where = " + ".join(f"window {w['length_m']:.0f} m" for w in window.get("windows", [window]))
     if "window_first" in sol.stats:
         first = sol.stats["window_first"]
         k = len(first.get("windows", [first]))

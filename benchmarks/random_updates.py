@@ -189,7 +189,15 @@ def main(argv: list[str] | None = None) -> int:
                 note = f" (full lap: {auto['full_lap']}"
                 note += f", {tried['iterations']} it)" if tried else ")"
             else:
-                note = f" (window from s = {auto['s_start_m']:.0f} m, {auto['length_m']:.0f} m)"
+                spans = auto.get("windows", [auto])
+                note = (
+                    " ("
+                    + ", ".join(
+                        f"window from s = {w['s_start_m']:.0f} m, {w['length_m']:.0f} m"
+                        for w in spans
+                    )
+                    + ")"
+                )
         elif window is not None and sol.status not in CONVERGED:
             # the map holds the patch already: the full lap from the last plan
             refused = sol

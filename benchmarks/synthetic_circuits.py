@@ -58,7 +58,7 @@ def circuit(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 
 def _where(window: dict | None) -> str:
     """Where a ``window="auto"`` replan was solved, from its ``stats["window"]``: the
-    window's length, or the full lap and why (no friction changed, the changes span
+    windows' lengths, or the full lap and why (no friction changed, the changes span
     too much, or the window did not converge, with its status and iterations)."""
     if not window:
         return "full lap"
@@ -66,7 +66,7 @@ def _where(window: dict | None) -> str:
         tried = window.get("attempt")
         extra = f", {tried['iterations']} it" if tried else ""
         return f"full lap ({window['full_lap']}{extra})"
-    return f"{window['length_m']:.0f} m"
+    return " + ".join(f"{w['length_m']:.0f} m" for w in window.get("windows", [window]))
 
 
 def _seeds(text: str) -> list[int]:

@@ -117,6 +117,15 @@ class _NotRun:
 _NOT_RUN = _NotRun()
 
 
+@dataclass(frozen=True)
+class _InTurn:
+    """The status and summed iterations of several windows solved in turn, for the
+    Solution of the lap they were stitched into."""
+
+    status: str
+    iterations: int
+
+
 @dataclass
 class _Stitched:
     """A window's solver result ``res`` (or ``_NOT_RUN``) and the lap stitched from
@@ -399,7 +408,8 @@ class Planner:
         lap is the plan's)."""
         self.friction, self._params = friction, params
         if sol.status in CONVERGED or self._last is None:
-            stitched = "length_m" in (sol.stats.get("window") or {})
+            window = sol.stats.get("window") or {}
+            stitched = bool(window) and "full_lap" not in window
             self._ipopt_duals = sol.solver != "sqp" or (
                 self._ipopt_duals and (sol.iterations == 0 or stitched)
             )
@@ -494,17 +504,22 @@ class Planner:
                 whose fitted friction differs from the plan's
                 (:func:`seqlap.window.window_around`: from 150 m before them to
                 at least 300 m after, at least 500 m long, its ends moved to
-                where the plan has slack, :func:`seqlap.window.plan_slack`) and
-                replans the full
-                lap instead when nothing changed, when the changes span too much
-                of the lap, when the plan was adopted (its friction unknown),
-                when the window's replan does not converge (``infeasible``: a
-                pinned end cannot be met), or when the window's line slides
-                (its largest side slip above ``SLIP_FACTOR`` times the plan's and
-                ``SLIP_MIN_RAD``: a poor local optimum, see ``SLIP_FACTOR``).
-                ``stats["window"]`` then says what was done, and for a window
-                that was not used, ``stats["window"]["attempt"]`` its status,
-                iterations, time (counted in ``solve_time_s``) and reason.
+                where the plan has slack, :func:`seqlap.window.plan_slack`), a
+                window around each group of them where they lie far apart
+                (:func:`seqlap.window.windows_around`; solved one after the
+                other, each from the lap with the ones before it stitched in;
+                ``stats["window"]["windows"]`` then lists them, and the
+                solution's ``iterations`` are their sum), and replans the full
+                lap instead when nothing changed, when the windows would cover
+                more than half the lap, when the plan was adopted (its friction
+                unknown), when a window's replan does not converge
+                (``infeasible``: a pinned end cannot be met), or when a window's
+                line slides (its largest side slip above ``SLIP_FACTOR`` times
+                the plan's and ``SLIP_MIN_RAD``: a poor local optimum, see
+                ``SLIP_FACTOR``).  ``stats["window"]`` then says what was done,
+                and for the window that was not used,
+                ``stats["window"]["attempt"]`` its status, iterations, time and
+                reason (``solve_time_s`` counts every window solved).
 
         Returns:
             The new solution; ``stats`` holds ``fit_time_s`` and the total time from
@@ -598,16 +613,17 @@ class Planner:
         window,
         win: Any = None,
         *,
-        base: tuple[np.ndarray, np.ndarray | None] | None = None,
+        after: _Stitched | None = None,
         outside: bool = True,
     ) -> _Stitched:
-        """One window from the last plan, or from ``base`` (w (n_w,), lam_g (n_g,):
-        the last plan with other windows stitched in), stitched into that lap; not
-        solved (the lap kept, ``stats["reason"]`` says why) when a wheel has no grip
-        somewhere or, with ``outside``, the update breaks the plan's rows outside
-        the window (a window first is only the full lap's start: no check)."""
+        """One window from the last plan, or from the lap ``after`` (the last plan
+        with other windows stitched in), stitched into that lap; not solved (the
+        lap kept, ``stats["reason"]`` says why) when a wheel has no grip somewhere
+        or, with ``outside``, the update breaks the plan's rows outside the window
+        (not checked for automatic windows, which hold every change)."""
         last = self._last
-        base_w, base_lam = (last.w, last.lam_g) if base is None else base
+        base = last if after is None else after
+        base_w, base_lam = base.w, base.lam_g
         reason = self._no_grip_reason(params)
         if reason is None:
             win, solver = self._window_solver(window, win)
@@ -634,7 +650,7 @@ class Planner:
                 stats["warm_attempt"] = warm
         else:
             nb = self.nlp.n_blk
-            lam_x_last = last.stats.get("lam_x")
+            lam_x_last = base.stats.get("lam_x")
             lam_x0 = None
             if lam0 is not None and lam_x_last is not None:
                 lam_x_full = np.asarray(lam_x_last).reshape(self.nlp.n_intervals, nb)
@@ -653,29 +669,37 @@ class Planner:
         return _Stitched(res, w, lam_g, stats, solve_time_s)
 
     def _run_auto_window(self, params, *, fit_time_s: float, t_start: float) -> Solution:
-        """``replan(..., window="auto")``: a window around the intervals whose friction
-        parameters differ from the plan's, or the full lap (see :meth:`replan`)."""
+        """``replan(..., window="auto")``: a window around each group of intervals
+        whose friction parameters differ from the plan's, solved in turn, or the
+        full lap (see :meth:`replan`)."""
         last = self._last
-        span, why, _ = self._auto_span(params)
-        if span is None:
+        spans, why = self._auto_spans(params)
+        if spans is None:
             sol = self._run(params, last.w, last.lam_g, fit_time_s=fit_time_s, t_start=t_start)
             return replace(sol, stats={**sol.stats, "window": {"auto": True, "full_lap": why}})
-        sol = self._run_window(params, span, fit_time_s=fit_time_s, t_start=t_start)
-        slides = self._slides(sol.w, last.beta_rad) if sol.status in CONVERGED else None
-        if sol.status in CONVERGED and slides is None:
-            info = {**sol.stats["window"], "auto": True}
-            return replace(sol, stats={**sol.stats, "window": info})
-        attempt = _window_report(span, sol.status, sol.iterations, sol.solve_time_s, sol.stats)
-        attempt["reason"] = slides or sol.stats.get("reason")
-        why = slides or f"the window ended {sol.status}"
-        log.info("%s; replanning the full lap", why)
-        full = self._run(params, last.w, last.lam_g, fit_time_s=fit_time_s, t_start=t_start)
-        info = {"auto": True, "full_lap": why, "attempt": attempt}
-        return replace(
-            full,
-            stats={**full.stats, "window": info},
-            solve_time_s=full.solve_time_s + sol.solve_time_s,
-        )
+        done, reports, window_time_s = self._windows_in_turn(params, spans, stop=True)
+        bad = reports[-1]
+        if bad["status"] not in CONVERGED or "reason" in bad:
+            why = bad.get("reason") or f"the window ended {bad['status']}"
+            log.info("%s; replanning the full lap", why)
+            full = self._run(params, last.w, last.lam_g, fit_time_s=fit_time_s, t_start=t_start)
+            info = {"auto": True, "full_lap": why, "attempt": bad}
+            return replace(
+                full,
+                stats={**full.stats, "window": info},
+                solve_time_s=full.solve_time_s + window_time_s,
+            )
+        if len(spans) == 1:
+            res, info = done.res, {**done.stats["window"], "auto": True}
+        else:
+            status = "acceptable" if any(r["status"] != "optimal" for r in reports) else "optimal"
+            res = _InTurn(status, sum(r["iterations"] for r in reports))
+            info = {"auto": True, "windows": reports}
+        stats = {**done.stats, "fit_time_s": fit_time_s, "window": info}
+        return self._solution(
+            params, done.w, res, done.lam_g, stats, self.solver_name, self.qp_name,
+            window_time_s, t_start,
+        )  # fmt: skip
 
     def _run_warm(self, params, *, fit_time_s: float, t_start: float) -> Solution:
         """A warm full-lap replan from the last plan, through the windows around the
@@ -686,22 +710,42 @@ class Planner:
         spans = self._window_first_spans(params)
         if spans is None:
             return self._run(params, last.w, last.lam_g, fit_time_s=fit_time_s, t_start=t_start)
+        done, reports, window_time_s = self._windows_in_turn(params, spans, stop=False)
+        start = last if done is None else done
+        limit = self._solver.options.max_time_s
+        full = self._run(
+            params, start.w, start.lam_g, fit_time_s=fit_time_s, t_start=t_start,
+            max_time_s=None if limit is None else max(0.0, limit - window_time_s),
+        )  # fmt: skip
+        return replace(
+            full,
+            stats={**full.stats, "window_first": _windows_report(reports)},
+            solve_time_s=full.solve_time_s + window_time_s,
+        )
+
+    def _windows_in_turn(
+        self, params, spans: list[tuple[float, float]], *, stop: bool
+    ) -> tuple[_Stitched | None, list[dict[str, Any]], float]:
+        """The windows ``spans`` solved one after the other, each from the lap with
+        the ones before it stitched in.  A window that does not converge, or whose
+        line slides (its report's ``reason`` says so), is left out, and with
+        ``stop`` ends the turn.  Returns the lap with the windows that were kept
+        stitched in (None: none was), every solved window's report
+        (:func:`_window_report`) and their time [s]."""
         from seqlap.window import make_window
 
-        wins = [make_window(self.nlp, *span) for span in spans]
-        start: tuple[np.ndarray, np.ndarray | None] = (last.w, last.lam_g)
+        last = self._last
+        done: _Stitched | None = None
         reports: list[dict[str, Any]] = []
         window_time_s = 0.0
-        for span, win in zip(spans, wins, strict=True):
-            windowed = self._stitched_window(params, span, win, base=start, outside=False)
+        for span in spans:
+            win = make_window(self.nlp, *span)
+            windowed = self._stitched_window(params, span, win, after=done, outside=False)
             window_time_s += windowed.solve_time_s
-            slides = None
             if windowed.status in CONVERGED:
                 slides = self._slides(windowed.w, last.beta_rad)
-                if slides is None:
-                    start = (windowed.w, windowed.lam_g)
-                else:
-                    log.info("%s; the full lap keeps the plan there", slides)
+                if slides is not None:
+                    log.info("%s; the plan is kept there", slides)
                     windowed.stats["reason"] = slides
             info = _window_report(
                 span, windowed.status, windowed.res.iterations, windowed.solve_time_s,
@@ -710,16 +754,11 @@ class Planner:
             if "reason" in windowed.stats:
                 info["reason"] = windowed.stats["reason"]
             reports.append(info)
-        limit = self._solver.options.max_time_s
-        full = self._run(
-            params, start[0], start[1], fit_time_s=fit_time_s, t_start=t_start,
-            max_time_s=None if limit is None else max(0.0, limit - window_time_s),
-        )  # fmt: skip
-        return replace(
-            full,
-            stats={**full.stats, "window_first": _windows_report(reports)},
-            solve_time_s=full.solve_time_s + window_time_s,
-        )
+            if windowed.status in CONVERGED and "reason" not in windowed.stats:
+                done = windowed
+            elif stop:
+                break
+        return done, reports, window_time_s
 
     def _slides(self, w: np.ndarray, beta_plan_rad: np.ndarray, nlp: Any = None) -> str | None:
         """Why the line ``w`` (of ``nlp``: a window's, else the lap's) is not a start
@@ -755,42 +794,35 @@ class Planner:
         active only where its distance to the bound is below its multiplier
         mended that case, 3 iterations, but sent the oil spot's replan from
         IPOPT's plan to a local optimum 0.67 s slower: not adopted.)"""
-        from seqlap.window import plan_slack, window_intervals, windows_around
+        from seqlap.window import window_intervals
 
         if not self.window_first or self.solver_name != "sqp" or self._ipopt_duals:
             return None
-        changed = self._changed_intervals(params)
-        if changed is None or not changed.any():
-            return None
-        last = self._last
-        slack = plan_slack(last.ax_mps2, last.v_mps, self.vehicle.v_max_mps)
-        spans = windows_around(changed, self.nlp.ds_m, **slack)
+        spans, _ = self._auto_spans(params)
         if spans is None:
             return None
-        viol = self.nlp.interval_violation(last.w, params)
-        broken = changed & (viol > WINDOW_FIRST_MIN_VIOLATION)
+        viol = self.nlp.interval_violation(self._last.w, params)
+        broken = self._changed_intervals(params) & (viol > WINDOW_FIRST_MIN_VIOLATION)
         n = self.nlp.n_intervals
         spans = [s for s in spans if np.any(broken & window_intervals(s, self.nlp.ds_m, n))]
         return spans or None
 
-    def _auto_span(
-        self, params: np.ndarray
-    ) -> tuple[tuple[float, float] | None, str, np.ndarray | None]:
-        """The automatic window (s_start_m, length_m) around the intervals whose
-        friction parameters in ``params`` differ from the plan's
-        (:func:`seqlap.window.window_around`), or None and why there is none; and
-        the (N,) mask of those intervals (None for an adopted plan)."""
-        from seqlap.window import plan_slack, window_around
+    def _auto_spans(self, params: np.ndarray) -> tuple[list[tuple[float, float]] | None, str]:
+        """The automatic windows [(s_start_m, length_m), ...] around the groups of
+        intervals whose friction parameters in ``params`` differ from the plan's
+        (:func:`seqlap.window.windows_around`, with the plan's slack at their ends),
+        or None and why there are none."""
+        from seqlap.window import plan_slack, windows_around
 
         changed = self._changed_intervals(params)
         if changed is None:
-            return None, "the plan's friction is not known (adopted)", None
+            return None, "the plan's friction is not known (adopted)"
         if not changed.any():
-            return None, "no friction changed", changed
+            return None, "no friction changed"
         last = self._last
         slack = plan_slack(last.ax_mps2, last.v_mps, self.vehicle.v_max_mps)
-        span = window_around(changed, self.nlp.ds_m, **slack)
-        return span, "the changes span too much", changed
+        spans = windows_around(changed, self.nlp.ds_m, **slack)
+        return spans, "the changes span too much"
 
     def _changed_intervals(self, params: np.ndarray) -> np.ndarray | None:
         """(N,) mask of the intervals whose friction parameters in ``params`` (N, n_p)

@@ -13,7 +13,13 @@ from seqlap.errors import InputError
 from seqlap.friction import CirclePatch, FrictionMap
 from seqlap.planner import WINDOW_FIRST_MIN_VIOLATION, Planner
 from seqlap.track import Track
-from seqlap.window import circular_runs, make_window, window_around, windows_around
+from seqlap.window import (
+    circular_runs,
+    make_window,
+    window_around,
+    window_intervals,
+    windows_around,
+)
 
 
 @pytest.fixture(scope="module")
@@ -366,6 +372,24 @@ def test_a_full_lap_replan_solves_a_window_around_each_of_two_changes_first(
     )
     assert sol.status == at_once.status == "optimal" and sol.max_violation <= 1e-6
     assert sol.lap_time_s == pytest.approx(at_once.lap_time_s, abs=1e-3)
+    # the automatic windows: the same two, the lap stitched from them (the plan's
+    # outside both), their iterations summed
+    staged.adopt(own, friction=1.0)
+    auto = staged.replan(patch, window="auto")
+    windows = auto.stats["window"]["windows"]
+    assert auto.stats["window"]["auto"] is True and "full_lap" not in auto.stats["window"]
+    assert [w["s_start_m"] for w in windows] == [first["s_start_m"], second["s_start_m"]]
+    assert auto.status == "optimal" and auto.max_violation <= 1e-6
+    assert auto.iterations == sum(w["iterations"] for w in windows)
+    inside = np.zeros(staged.nlp.n_intervals, dtype=bool)
+    for w in windows:  # with the exit block, pinned to the plan
+        inside |= window_intervals((w["s_start_m"], w["length_m"]), staged.nlp.ds_m, inside.size)
+    blocks_auto, blocks_own = staged.nlp.blocks(auto.w), staged.nlp.blocks(own.w)
+    assert np.array_equal(blocks_auto[~inside], blocks_own[~inside])
+    assert not np.allclose(blocks_auto[inside], blocks_own[inside])
+    # a window slower than the full lap: its ends are pinned to the plan
+    assert auto.lap_time_s >= sol.lap_time_s - 1e-6
+    assert staged.last is auto
 
 
 def test_the_window_first_and_the_full_lap_share_a_deadline(planned) -> None:
