@@ -775,16 +775,17 @@ class Planner:
 
     def _window_first_spans(self, params: np.ndarray) -> list[tuple[float, float]] | None:
         """The windows [(s_start_m, length_m), ...] a warm full-lap replan solves
-        first: one around each group of intervals whose friction changed
-        (:func:`seqlap.window.windows_around`, with the plan's slack at their ends)
-        where the plan violates the new friction's rows there (by more than
-        ``WINDOW_FIRST_MIN_VIOLATION``: elsewhere the plan is a good start as it
-        is).  None (the full lap at once) without ``window_first``, with IPOPT,
-        after :meth:`adopt` (the plan's friction is not known), when nothing
-        changed, when the windows together would cover more than
-        ``seqlap.window.AUTO_MAX_SHARE`` of the lap, when the plan meets the new
-        rows in all of them, and when its multipliers are IPOPT's (see
-        :meth:`_accept`).  Stitched next to the window's, IPOPT's interior-point
+        first: :func:`seqlap.window.windows_around` (with the plan's slack at their
+        ends) the runs of intervals whose friction changed in which the plan
+        violates the new friction's rows somewhere (by more than
+        ``WINDOW_FIRST_MIN_VIOLATION``); the other runs are left to the full lap,
+        from a plan that is a good start there, and take no share of the lap.
+        None (the full lap at once) without ``window_first``, with IPOPT, after
+        :meth:`adopt` (the plan's friction is not known), when nothing changed,
+        when the plan meets the new rows on every changed interval, when the
+        windows together would cover more than ``seqlap.window.AUTO_MAX_SHARE`` of
+        the lap, and when its multipliers are IPOPT's (see :meth:`_accept`).
+        Stitched next to the window's, IPOPT's interior-point
         multipliers misled the full lap: on Berlin (wet apex, from IPOPT's cold
         plan made the planner's own by a replan of no change) about 700 rows with
         multipliers of 1e-5 to 1e-4, up to 2.5e-4 from their bounds, counted as
@@ -794,35 +795,44 @@ class Planner:
         active only where its distance to the bound is below its multiplier
         mended that case, 3 iterations, but sent the oil spot's replan from
         IPOPT's plan to a local optimum 0.67 s slower: not adopted.)"""
-        from seqlap.window import window_intervals
+        from seqlap.window import circular_runs
 
         if not self.window_first or self.solver_name != "sqp" or self._ipopt_duals:
             return None
-        spans, _ = self._auto_spans(params)
-        if spans is None:
+        changed = self._changed_intervals(params)
+        if changed is None or not changed.any():
             return None
         viol = self.nlp.interval_violation(self._last.w, params)
-        broken = self._changed_intervals(params) & (viol > WINDOW_FIRST_MIN_VIOLATION)
-        n = self.nlp.n_intervals
-        spans = [s for s in spans if np.any(broken & window_intervals(s, self.nlp.ds_m, n))]
-        return spans or None
+        broken = changed & (viol > WINDOW_FIRST_MIN_VIOLATION)
+        # only the runs of changes the plan no longer meets get windows: the full
+        # lap takes the others in its stride, and fewer windows fit the lap
+        n = changed.size
+        kept = np.zeros(n, dtype=bool)
+        for a, b in circular_runs(np.flatnonzero(changed), n):
+            run = (a + np.arange((b - a) % n + 1)) % n
+            kept[run] = broken[run].any()
+        return self._spans_around(kept) if kept.any() else None
 
     def _auto_spans(self, params: np.ndarray) -> tuple[list[tuple[float, float]] | None, str]:
         """The automatic windows [(s_start_m, length_m), ...] around the groups of
         intervals whose friction parameters in ``params`` differ from the plan's
         (:func:`seqlap.window.windows_around`, with the plan's slack at their ends),
         or None and why there are none."""
-        from seqlap.window import plan_slack, windows_around
-
         changed = self._changed_intervals(params)
         if changed is None:
             return None, "the plan's friction is not known (adopted)"
         if not changed.any():
             return None, "no friction changed"
+        return self._spans_around(changed), "the changes span too much"
+
+    def _spans_around(self, intervals: np.ndarray) -> list[tuple[float, float]] | None:
+        """:func:`seqlap.window.windows_around` the (N,) bool ``intervals``, with the
+        last plan's slack at the windows' ends."""
+        from seqlap.window import plan_slack, windows_around
+
         last = self._last
         slack = plan_slack(last.ax_mps2, last.v_mps, self.vehicle.v_max_mps)
-        spans = windows_around(changed, self.nlp.ds_m, **slack)
-        return spans, "the changes span too much"
+        return windows_around(intervals, self.nlp.ds_m, **slack)
 
     def _changed_intervals(self, params: np.ndarray) -> np.ndarray | None:
         """(N,) mask of the intervals whose friction parameters in ``params`` (N, n_p)

@@ -392,6 +392,45 @@ def test_a_full_lap_replan_solves_a_window_around_each_of_two_changes_first(
     assert staged.last is auto
 
 
+def test_a_change_the_plan_still_meets_gets_no_window_first(planned, monkeypatch) -> None:
+    """A patch of mu 0.995 (the plan breaks its rows by only 4e-3, under
+    WINDOW_FIRST_MIN_VIOLATION) far from one of mu 0.6: only the latter gets a
+    window first, and the former takes no share of the lap (with both, the
+    windows would not fit it)."""
+    import seqlap.window
+
+    ipopt, _, _, _ = planned
+    track = ipopt.track
+    n = track.n_points
+    k_wet, k_damp = n // 3, n // 3 + n // 2
+    patch = [
+        CirclePatch(float(track.x_m[k_wet]), float(track.y_m[k_wet]), 25.0, 0.6),
+        CirclePatch(float(track.x_m[k_damp]), float(track.y_m[k_damp]), 25.0, 0.995),
+    ]
+    short = windows_around
+    monkeypatch.setattr(
+        seqlap.window,
+        "windows_around",
+        lambda changed, ds_m, **_: short(changed, ds_m, lead_m=100.0, tail_m=150.0,
+                                         min_length_m=250.0, max_share=0.3),
+    )  # fmt: skip
+    staged = Planner(track, "devbot", 1.0)
+    own = staged.solve()
+    params = staged._fit(staged.friction.patched(tuple(patch)))[0]
+    changed = seqlap.window.changed_intervals(params, staged._last_params)
+    assert windows_around(changed, staged.nlp.ds_m, lead_m=100.0, tail_m=150.0,
+                          min_length_m=250.0, max_share=0.3) is None  # fmt: skip
+    (span,) = staged._window_first_spans(params)
+    sol = staged.replan(patch)
+    info = sol.stats["window_first"]
+    assert "windows" not in info and info["s_start_m"] == span[0]
+    assert (k_wet * staged.nlp.ds_m - span[0]) % track.length_m < span[1]  # it holds the wet one
+    assert info["status"] == "optimal" and sol.status == "optimal"
+    assert own.lap_time_s < sol.lap_time_s
+    viol = staged.nlp.interval_violation(own.w, params)
+    assert 0.0 < viol[k_damp] < WINDOW_FIRST_MIN_VIOLATION < viol[k_wet]
+
+
 def test_the_window_first_and_the_full_lap_share_a_deadline(planned) -> None:
     ipopt, _, patch, _ = planned
     plan = Planner(ipopt.track, "devbot", 1.0).solve()
