@@ -508,8 +508,9 @@ class Planner:
                 window around each group of them where they lie far apart
                 (:func:`seqlap.window.windows_around`; solved one after the
                 other, each from the lap with the ones before it stitched in;
-                ``stats["window"]["windows"]`` then lists them, and the
-                solution's ``iterations`` are their sum), and replans the full
+                ``stats["window"]["windows"]`` then lists them, the
+                solution's ``iterations`` are their sum, and its solver stats
+                (``history``, ``kkt``) the last window's), and replans the full
                 lap instead when nothing changed, when the windows would cover
                 more than half the lap, when the plan was adopted (its friction
                 unknown), when a window's replan does not converge
