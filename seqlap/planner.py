@@ -511,8 +511,9 @@ class Planner:
                 ``stats["window"]["windows"]`` then lists them, the
                 solution's ``iterations`` are their sum, and its solver stats
                 (``history``, ``kkt``) the last window's), and replans the full
-                lap instead when nothing changed, when the windows would cover
-                more than half the lap, when the plan was adopted (its friction
+                lap instead when nothing changed, when a window would cover
+                more than half the lap or the windows together more than
+                ``seqlap.window.AUTO_TOTAL_SHARE`` of it, when the plan was adopted (its friction
                 unknown), when a window's replan does not converge
                 (``infeasible``: a pinned end cannot be met), or when a window's
                 line slides (its largest side slip above ``SLIP_FACTOR`` times
@@ -784,9 +785,9 @@ class Planner:
         None (the full lap at once) without ``window_first``, with IPOPT, after
         :meth:`adopt` (the plan's friction is not known), when nothing changed,
         when the plan meets the new rows on every changed interval, when the
-        windows together would cover more than ``seqlap.window.AUTO_MAX_SHARE`` of
-        the lap, and when its multipliers are IPOPT's (see :meth:`_accept`).
-        Stitched next to the window's, IPOPT's interior-point
+        windows would cover too much of the lap (``seqlap.window.AUTO_MAX_SHARE``
+        each, ``AUTO_TOTAL_SHARE`` together), and when its multipliers are
+        IPOPT's (see :meth:`_accept`).  Stitched next to the window's, IPOPT's interior-point
         multipliers misled the full lap: on Berlin (wet apex, from IPOPT's cold
         plan made the planner's own by a replan of no change) about 700 rows with
         multipliers of 1e-5 to 1e-4, up to 2.5e-4 from their bounds, counted as

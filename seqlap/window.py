@@ -64,6 +64,14 @@ AUTO_MIN_LENGTH_M = 500.0
 #: Largest share of the lap an automatic window may cover; beyond it the full lap
 #: is replanned (a window that long saves little and pins more).
 AUTO_MAX_SHARE = 0.5
+#: Largest share of the lap that several windows around changes far apart
+#: (:func:`windows_around`) may cover together, each within AUTO_MAX_SHARE.
+#: Measured on Berlin (``benchmarks/random_updates.py --circles K``, the window
+#: first, stop 35) against 0.5: 20 updates of 3 circles (``--seed 36``) 18 through
+#: windows against 13, mean 1.11 s against 1.33 s, the same laps to 1 ms; 15 of 4
+#: circles (``--seed 39``) 10 against 2, mean 1.72 s against 1.90 s, max 3.94 s
+#: against 4.99 s, the laps -0.050 to +0.021 s apart, 0.031 s faster at the end.
+AUTO_TOTAL_SHARE = 0.8
 #: How far [m] an automatic window reaches beyond the nearest interval where the
 #: plan has slack, when its first interval or its tail has none
 #: (:func:`window_around`).  An end
@@ -283,7 +291,7 @@ def window_around(
 
 
 def windows_around(
-    changed: np.ndarray, ds_m: float, **placement: Any
+    changed: np.ndarray, ds_m: float, total_share: float = AUTO_TOTAL_SHARE, **placement: Any
 ) -> list[tuple[float, float]] | None:
     """Disjoint windows ``[(s_start_m, length_m), ...]``, in lap order, one around
     each group of the intervals ``changed`` (N,) bool: each group's window is
@@ -291,7 +299,9 @@ def windows_around(
     and groups whose windows would share an interval are one group.  Changes in
     places far apart (two patches on opposite sides of the lap) so get a window
     each, where one window would span the lap between them.  None when nothing
-    changed or the windows together cover more than ``max_share`` of the lap."""
+    changed, when a group's window would be too long (:func:`window_around`'s
+    ``max_share``) or the windows together cover more than ``total_share`` of the
+    lap."""
     changed = np.asarray(changed, dtype=bool)
     n = changed.size
     runs = circular_runs(np.flatnonzero(changed), n)
@@ -302,7 +312,6 @@ def windows_around(
         mask = np.zeros(n, dtype=bool)
         mask[(a + np.arange((b - a) % n + 1)) % n] = True
         groups.append(mask)
-    max_share = placement.get("max_share", AUTO_MAX_SHARE)
     while True:
         spans = [window_around(g, ds_m, **placement) for g in groups]
         if any(span is None for span in spans):
@@ -317,7 +326,7 @@ def windows_around(
             break
         i, j = pair
         groups[i] = groups[i] | groups.pop(j)
-    if sum(length for _, length in spans) > max_share * n * ds_m:
+    if sum(length for _, length in spans) > total_share * n * ds_m:
         return None
     order = np.argsort([np.flatnonzero(g)[0] for g in groups])
     return [spans[i] for i in order]

@@ -222,8 +222,10 @@ def test_changes_far_apart_get_a_window_each() -> None:
     changed[[40, 41, 150]] = True  # s = 400-420 m and 1500 m
     # each its own window_around: 150 m before it, 500 m long
     assert windows_around(changed, 10.0) == [(250.0, 500.0), (1350.0, 500.0)]
-    # together more than max_share of the lap: the full lap
-    assert windows_around(changed, 10.0, max_share=0.45) is None
+    # together more than total_share of the lap, or one longer than max_share:
+    # the full lap
+    assert windows_around(changed, 10.0, total_share=0.45) is None
+    assert windows_around(changed, 10.0, max_share=0.2) is None
     # windows that would share an interval are one, over both changes
     changed[150] = False
     changed[70] = True
@@ -412,14 +414,14 @@ def test_a_change_the_plan_still_meets_gets_no_window_first(planned, monkeypatch
         seqlap.window,
         "windows_around",
         lambda changed, ds_m, **_: short(changed, ds_m, lead_m=100.0, tail_m=150.0,
-                                         min_length_m=250.0, max_share=0.3),
+                                         min_length_m=250.0, total_share=0.3),
     )  # fmt: skip
     staged = Planner(track, "devbot", 1.0)
     own = staged.solve()
     params = staged._fit(staged.friction.patched(tuple(patch)))[0]
     changed = seqlap.window.changed_intervals(params, staged._last_params)
     assert windows_around(changed, staged.nlp.ds_m, lead_m=100.0, tail_m=150.0,
-                          min_length_m=250.0, max_share=0.3) is None  # fmt: skip
+                          min_length_m=250.0, total_share=0.3) is None  # fmt: skip
     (span,) = staged._window_first_spans(params)
     sol = staged.replan(patch)
     info = sol.stats["window_first"]
