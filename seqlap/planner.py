@@ -513,9 +513,9 @@ class Planner:
                 (``history``, ``kkt``) the last window's), and replans the full
                 lap instead when nothing changed, when a window would cover
                 more than half the lap or the windows together more than
-                ``seqlap.window.AUTO_TOTAL_SHARE`` of it, when the plan was adopted (its friction
-                unknown), when a window's replan does not converge
-                (``infeasible``: a pinned end cannot be met), or when a window's
+                ``seqlap.window.AUTO_TOTAL_SHARE`` of it, when the plan was
+                adopted (its friction unknown), when a window's replan does not
+                converge (``infeasible``: a pinned end cannot be met), or when a window's
                 line slides (its largest side slip above ``SLIP_FACTOR`` times
                 the plan's and ``SLIP_MIN_RAD``: a poor local optimum, see
                 ``SLIP_FACTOR``).  ``stats["window"]`` then says what was done,
@@ -694,8 +694,8 @@ class Planner:
         if len(spans) == 1:
             res, info = done.res, {**done.stats["window"], "auto": True}
         else:
-            status = "acceptable" if any(r["status"] != "optimal" for r in reports) else "optimal"
-            res = _InTurn(status, sum(r["iterations"] for r in reports))
+            summary = _windows_report(reports)
+            res = _InTurn(summary["status"], summary["iterations"])
             info = {"auto": True, "windows": reports}
         stats = {**done.stats, "fit_time_s": fit_time_s, "window": info}
         return self._solution(
@@ -787,8 +787,8 @@ class Planner:
         when the plan meets the new rows on every changed interval, when the
         windows would cover too much of the lap (``seqlap.window.AUTO_MAX_SHARE``
         each, ``AUTO_TOTAL_SHARE`` together), and when its multipliers are
-        IPOPT's (see :meth:`_accept`).  Stitched next to the window's, IPOPT's interior-point
-        multipliers misled the full lap: on Berlin (wet apex, from IPOPT's cold
+        IPOPT's (see :meth:`_accept`).  Stitched next to the window's, IPOPT's
+        interior-point multipliers misled the full lap: on Berlin (wet apex, from IPOPT's cold
         plan made the planner's own by a replan of no change) about 700 rows with
         multipliers of 1e-5 to 1e-4, up to 2.5e-4 from their bounds, counted as
         active for the augmentation (:mod:`seqlap.sqp.linearise`), seven steps in a
@@ -797,7 +797,7 @@ class Planner:
         active only where its distance to the bound is below its multiplier
         mended that case, 3 iterations, but sent the oil spot's replan from
         IPOPT's plan to a local optimum 0.67 s slower: not adopted.)"""
-        from seqlap.window import circular_runs
+        from seqlap.window import run_masks
 
         if not self.window_first or self.solver_name != "sqp" or self._ipopt_duals:
             return None
@@ -808,11 +808,10 @@ class Planner:
         broken = changed & (viol > WINDOW_FIRST_MIN_VIOLATION)
         # only the runs of changes the plan no longer meets get windows: the full
         # lap takes the others in its stride, and fewer windows fit the lap
-        n = changed.size
-        kept = np.zeros(n, dtype=bool)
-        for a, b in circular_runs(np.flatnonzero(changed), n):
-            run = (a + np.arange((b - a) % n + 1)) % n
-            kept[run] = broken[run].any()
+        kept = np.zeros(changed.size, dtype=bool)
+        for run in run_masks(changed):
+            if broken[run].any():
+                kept |= run
         return self._spans_around(kept) if kept.any() else None
 
     def _auto_spans(self, params: np.ndarray) -> tuple[list[tuple[float, float]] | None, str]:

@@ -302,16 +302,10 @@ def windows_around(
     changed, when a group's window would be too long (:func:`window_around`'s
     ``max_share``) or the windows together cover more than ``total_share`` of the
     lap."""
-    changed = np.asarray(changed, dtype=bool)
-    n = changed.size
-    runs = circular_runs(np.flatnonzero(changed), n)
-    if not runs:
+    groups = run_masks(changed)
+    if not groups:
         return None
-    groups = []
-    for a, b in runs:
-        mask = np.zeros(n, dtype=bool)
-        mask[(a + np.arange((b - a) % n + 1)) % n] = True
-        groups.append(mask)
+    n = groups[0].size
     while True:
         spans = [window_around(g, ds_m, **placement) for g in groups]
         if any(span is None for span in spans):
@@ -335,8 +329,7 @@ def windows_around(
 def window_intervals(span: tuple[float, float], ds_m: float, n: int) -> np.ndarray:
     """(n,) mask of the lap intervals a window ``span`` (s_start_m, length_m) holds,
     its exit block included (where :func:`make_window` would round it to)."""
-    k0 = int(np.rint(span[0] / ds_m))
-    m = int(np.ceil(span[1] / ds_m - 1e-9))
+    k0, m = _grid_span(span[0], span[1], ds_m, n)
     mask = np.zeros(n, dtype=bool)
     mask[(k0 + np.arange(m + 1)) % n] = True
     return mask
@@ -369,7 +362,7 @@ def make_window(nlp: CollocationNLP, s_start_m: float, length_m: float) -> Windo
     lap = n * ds
     if not np.isfinite(s_start_m) or not np.isfinite(length_m):
         raise InputError(f"window ({s_start_m}, {length_m}): give a finite start and length in m")
-    m = int(np.ceil(length_m / ds - 1e-9))
+    k0, m = _grid_span(s_start_m, length_m, ds, n)
     if m < MIN_WINDOW_INTERVALS:
         raise InputError(
             f"window length {length_m:g} m is under {MIN_WINDOW_INTERVALS} intervals of "
@@ -380,7 +373,6 @@ def make_window(nlp: CollocationNLP, s_start_m: float, length_m: float) -> Windo
             f"window length {length_m:g} m covers the whole {lap:.0f} m lap: replan the full "
             "lap instead (no window)"
         )
-    k0 = int(np.rint((s_start_m % lap) / ds)) % n
     blocks = (k0 + np.arange(m + 1)) % n
     ngs, nb = nlp.n_g_stage, nlp.n_blk
     lbg = nlp.lbg.reshape(n, ngs)[blocks].copy()
@@ -415,6 +407,27 @@ def make_window(nlp: CollocationNLP, s_start_m: float, length_m: float) -> Windo
         _nlp_cache={},
     )
     return Window(full=nlp, k0=k0, m=m, blocks=blocks, nlp=sub)
+
+
+def _grid_span(s_start_m: float, length_m: float, ds_m: float, n: int) -> tuple[int, int]:
+    """(k0, m): a window's first grid point (``s_start_m`` rounded to the nearest,
+    around the lap of ``n`` intervals of ``ds_m``) and its number of intervals
+    (``length_m`` rounded up)."""
+    k0 = int(np.rint((s_start_m % (n * ds_m)) / ds_m)) % n
+    return k0, int(np.ceil(length_m / ds_m - 1e-9))
+
+
+def run_masks(changed: np.ndarray) -> list[np.ndarray]:
+    """One (N,) bool mask per run of consecutive ``changed`` (N,) bool intervals on
+    the closed lap (:func:`circular_runs`), in the runs' order."""
+    changed = np.asarray(changed, dtype=bool)
+    n = changed.size
+    masks = []
+    for a, b in circular_runs(np.flatnonzero(changed), n):
+        mask = np.zeros(n, dtype=bool)
+        mask[(a + np.arange((b - a) % n + 1)) % n] = True
+        masks.append(mask)
+    return masks
 
 
 def circular_runs(indices: np.ndarray, n: int) -> list[tuple[int, int]]:
