@@ -33,13 +33,13 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
 def _replan_cell(sol) -> str:
-    window = sol.stats.get("window") or {}
+    windows = sol.windows()
     where = "full lap"
-    if window and "full_lap" not in window:
-        where = " + ".join(f"window {w['length_m']:.0f} m" for w in window.get("windows", [window]))
+    if windows:
+        where = " + ".join(f"window {w['length_m']:.0f} m" for w in windows)
     if "window_first" in sol.stats:
         first = sol.stats["window_first"]
-        k = len(first.get("windows", [first]))
+        k = len(sol.windows("window_first"))
         where += f" after {first['iterations']} it on " + (
             "the window" if k == 1 else f"{k} windows"
         )

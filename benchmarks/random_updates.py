@@ -189,12 +189,11 @@ def main(argv: list[str] | None = None) -> int:
                 note = f" (full lap: {auto['full_lap']}"
                 note += f", {tried['iterations']} it)" if tried else ")"
             else:
-                spans = auto.get("windows", [auto])
                 note = (
                     " ("
                     + ", ".join(
                         f"window from s = {w['s_start_m']:.0f} m, {w['length_m']:.0f} m"
-                        for w in spans
+                        for w in sol.windows()
                     )
                     + ")"
                 )
@@ -218,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         if "window_first" in sol.stats:
             first_win = sol.stats["window_first"]
-            k = len(first_win.get("windows", [first_win]))
+            k = len(sol.windows("window_first"))
             where = "the window" if k == 1 else f"{k} windows"
             line += f" (after {first_win['iterations']} it on {where}, {first_win['status']})"
         if window == "auto":

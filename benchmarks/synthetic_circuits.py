@@ -56,17 +56,16 @@ def circuit(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     raise RuntimeError(f"seed {seed}: no circuit within the limits in 200 draws")
 
 
-def _where(window: dict | None) -> str:
+def _where(sol) -> str:
     """Where a ``window="auto"`` replan was solved, from its ``stats["window"]``: the
     windows' lengths, or the full lap and why (no friction changed, the changes span
     too much, or the window did not converge, with its status and iterations)."""
-    if not window:
-        return "full lap"
+    window = sol.stats.get("window") or {}
     if "full_lap" in window:
         tried = window.get("attempt")
         extra = f", {tried['iterations']} it" if tried else ""
         return f"full lap ({window['full_lap']}{extra})"
-    return " + ".join(f"{w['length_m']:.0f} m" for w in window.get("windows", [window]))
+    return " + ".join(f"{w['length_m']:.0f} m" for w in sol.windows()) or "full lap"
 
 
 def _seeds(text: str) -> list[int]:
@@ -128,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
                 mu=float(rng.uniform(0.3, 1.2)),
             )
             sol = planner.replan([patch], window="auto")
-            where = _where(sol.stats.get("window"))
+            where = _where(sol)
             replans.append(
                 f"| {seed} | {u} | {patch.radius_m:.0f} | {patch.mu:.2f} | {sol.status} "
                 f"| {sol.iterations} | {sol.stats['total_time_s']:.2f} | {sol.lap_time_s:.4f} "

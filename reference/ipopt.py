@@ -15,6 +15,7 @@ import casadi as ca
 import numpy as np
 
 from seqlap.collocation import CollocationNLP
+from seqlap.errors import SeqlapError
 
 #: IPOPT return status -> seqlap's canonical status.
 STATUS_MAP: dict[str, str] = {
@@ -144,6 +145,19 @@ class IpoptSolver:
             problem = {"x": sym["x"], "p": sym["p"], "f": sym["f"], "g": sym["g"]}
             self._solvers[warm] = ca.nlpsol("ipopt_ref", "ipopt", problem, solver_opts)
         return self._solvers[warm]
+
+    def rebind(self, nlp: CollocationNLP) -> None:
+        """Solve ``nlp`` from now on, an NLP of this one's structure
+        (:meth:`~seqlap.collocation.CollocationNLP.shares_structure`: a window of
+        the same length elsewhere on the lap), keeping the built IPOPT solvers (its
+        bounds are passed at each solve).
+
+        Raises:
+            SeqlapError: ``nlp`` has another structure.
+        """
+        if not self.nlp.shares_structure(nlp):
+            raise SeqlapError("rebind: the NLP differs in more than its bounds and track")
+        self.nlp = nlp
 
     def solve(
         self,

@@ -14,9 +14,12 @@ import os
 import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from seqlap.errors import InputError, SeqlapError
+
+if TYPE_CHECKING:  # the solver stack is imported on first use (a fast --help)
+    from seqlap.solution import Solution
 
 
 def write_summary(summary: dict[str, Any], target: str | None) -> None:
@@ -246,10 +249,10 @@ def _cmd_replan(args: argparse.Namespace) -> int:
     except InputError as exc:
         raise InputError(f"{scenario.source}: its update: {exc}") from None
     if isinstance(window, tuple):  # refused now rather than after the first plan
-        from seqlap.window import make_window
+        from seqlap.window import window_span
 
         try:
-            make_window(planner.nlp, *window)
+            window_span(planner.nlp, *window)
         except InputError as exc:
             raise InputError(f"--window {' '.join(args.window)}: {exc}") from None
     with _solver_output():
@@ -286,11 +289,7 @@ def _cmd_replan(args: argparse.Namespace) -> int:
             print(
                 f"seqlap: replan {sol.status}, lap time {sol.lap_time_s:.3f} s "
                 f"({sol.lap_time_s - first.lap_time_s:+.3f} s), {sol.iterations} iterations"
-                + (
-                    _window_first_note(sol.stats["window_first"])
-                    if "window_first" in sol.stats
-                    else ", "
-                )
+                + (_window_first_note(sol) if "window_first" in sol.stats else ", ")
                 + f"{replan['solve_time_s']:.2f} s from update to solution",
                 file=sys.stderr,
             )
@@ -428,11 +427,11 @@ def _make_planner(args: argparse.Namespace, track_path: str | None, friction: An
     )
 
 
-def _window_first_note(info: dict[str, Any]) -> str:
+def _window_first_note(sol: Solution) -> str:
     """How many iterations the windows first took, for the replan's message."""
-    k = len(info.get("windows", [info]))
+    k = len(sol.windows("window_first"))
     where = "the window around the change" if k == 1 else f"{k} windows around the changes"
-    return f" after {info['iterations']} on {where}, "
+    return f" after {sol.stats['window_first']['iterations']} on {where}, "
 
 
 def _finish(summary: dict[str, Any], args: argparse.Namespace, statuses: list[str]) -> int:

@@ -165,6 +165,22 @@ class CollocationNLP:
     def n_p(self) -> int:
         return self.track_params.shape[1]
 
+    def shares_structure(self, other: CollocationNLP) -> bool:
+        """Whether ``other`` differs from this NLP in its variable bounds, grid
+        positions and track parameters only: the same stage function, intervals,
+        row bounds and regularisation, so a solver built for one solves the other
+        (two windows of the same length elsewhere on the lap, :mod:`seqlap.window`).
+        """
+        return (
+            other.stage is self.stage
+            and other.n_intervals == self.n_intervals
+            and other.track_params.shape == self.track_params.shape
+            and np.array_equal(other.lbg, self.lbg)
+            and np.array_equal(other.ubg, self.ubg)
+            and other.Q.shape == self.Q.shape
+            and (other.Q != self.Q).nnz == 0
+        )
+
     # ---- structure the SQP exploits --------------------------------------------
     @property
     def local_vars(self) -> np.ndarray:

@@ -93,9 +93,13 @@ SOLVERS = ("sqp", "ipopt")
 QP_BACKENDS = ("osqp", "clarabel", "piqp", "cvxpy")
 DEFAULT_SOLVER = "sqp"
 DEFAULT_QP = "piqp"
-#: Window solvers a planner keeps (the most recently used): each holds its QP
-#: solver's factorisations, and a car replans windows at ever new places.
+#: Window solvers a planner keeps (the most recently used), one per window length
+#: (in intervals): each holds its derivative functions and its QP solvers'
+#: factorisations, and serves every window of that length, wherever on the lap
+#: (:meth:`seqlap.sqp.solver.SQPSolver.rebind`), since a car replans windows at
+#: ever new places.  The window NLPs themselves are kept by place (``WINDOWS_KEPT``).
 WINDOW_SOLVERS_KEPT = 8
+WINDOWS_KEPT = 32
 #: Row violation (in the NLP's row units) above which a plan outside a window no
 #: longer counts as feasible under a new friction map: the SQP's default
 #: ``tol_primal``, and the issue's bound on a solution's violation.
@@ -383,7 +387,8 @@ class Planner:
             self.track, self.model, self.basis.kind, self.basis.n_coeffs, tyre_friction
         )
         self._options = dict(solver_options or {})
-        self._windows: OrderedDict[tuple[int, int], tuple[Any, Any]] = OrderedDict()
+        self._windows: OrderedDict[tuple[int, int], Any] = OrderedDict()  # (k0, m): Window
+        self._window_solvers: OrderedDict[int, Any] = OrderedDict()  # m: solver
         self._solver = self._make_solver(self.nlp, compiled=True)
         self.build_time_s = time.perf_counter() - t0
         self.friction = _as_friction(friction)
@@ -471,7 +476,7 @@ class Planner:
             self._ipopt_duals = solution.solver != "sqp"
             # the QP layers' active sets belong to the plans they were solved on: the
             # next replan's first QP guesses its set from the adopted multipliers
-            for solver in (self._solver, *(s for _, s in self._windows.values())):
+            for solver in (self._solver, *self._window_solvers.values()):
                 forget = getattr(solver, "forget_active_set", None)
                 if forget is not None:
                     forget()
@@ -542,19 +547,16 @@ class Planner:
                     "a windowed replan starts from the current plan: call solve() first, "
                     "and do not combine window with cold"
                 )
-            win = None
             if isinstance(window, tuple):
-                from seqlap.window import make_window
+                from seqlap.window import window_span
 
-                win = make_window(self.nlp, *window)  # its InputError, before the fit
+                window_span(self.nlp, *window)  # its InputError, before the fit
             params, fit_time = self._fit(new_map)
             if window is not None:
                 if window == "auto":
                     sol = self._run_auto_window(params, fit_time_s=fit_time, t_start=t_start)
                 else:
-                    sol = self._run_window(
-                        params, window, fit_time_s=fit_time, t_start=t_start, win=win
-                    )
+                    sol = self._run_window(params, window, fit_time_s=fit_time, t_start=t_start)
                 self._accept(new_map, params, sol)
                 return sol
             if cold or self._last is None:
@@ -571,22 +573,32 @@ class Planner:
         params, self._fit_result = self.nlp.fit_friction(self.track, friction, self.basis)
         return params, time.perf_counter() - t0
 
-    def _window_solver(self, window: tuple[float, float], win: Any = None):
-        from seqlap.window import make_window
+    def _window_solver(self, window: tuple[float, float]):
+        """The (Window, solver) of the window ``window`` (s_start_m, length_m).
 
-        if win is None:
-            s_start, length = (float(v) for v in window)
-            win = make_window(self.nlp, s_start, length)
-        key = (win.k0, win.m)
-        if key in self._windows:
-            self._windows.move_to_end(key)
-        else:
-            # a window is smaller and built on first use: IPOPT's JIT compile is not
-            # worth its seconds there
-            self._windows[key] = (win, self._make_solver(win.nlp, compiled=False))
-            while len(self._windows) > WINDOW_SOLVERS_KEPT:
-                self._windows.popitem(last=False)
-        return self._windows[key]
+        The window NLP is built on first use and kept by place (``WINDOWS_KEPT``);
+        the solver by the window's length (``WINDOW_SOLVERS_KEPT``), built for the
+        first window of that length and bound to the window at hand
+        (``rebind``).  Measured on Berlin's 500 m wet-apex window: a new solver
+        costs 25-40 ms to build and its first solve some more (symbolic
+        factorisations, the QP back end's setup); see ``docs/HISTORY.md``, stop 36.
+        """
+        from seqlap.window import make_window, window_span
+
+        s_start, length = (float(v) for v in window)
+        key = window_span(self.nlp, s_start, length)
+        win = _kept(
+            self._windows, key, lambda: make_window(self.nlp, s_start, length), WINDOWS_KEPT
+        )
+        # a window is smaller and built on first use: IPOPT's JIT compile is not
+        # worth its seconds there
+        solver = _kept(
+            self._window_solvers, win.m,
+            lambda: self._make_solver(win.nlp, compiled=False), WINDOW_SOLVERS_KEPT,
+        )  # fmt: skip
+        if solver.nlp is not win.nlp:
+            solver.rebind(win.nlp)
+        return win, solver
 
     def _make_solver(self, nlp, *, compiled: bool) -> Any:
         """This planner's solver (SQP or IPOPT, with its options) on ``nlp``."""
@@ -598,11 +610,9 @@ class Planner:
 
         return IpoptSolver(nlp, self._options, compiled=compiled)
 
-    def _run_window(
-        self, params, window, *, fit_time_s: float, t_start: float, win: Any = None
-    ) -> Solution:
+    def _run_window(self, params, window, *, fit_time_s: float, t_start: float) -> Solution:
         """Solve one window from the last plan and stitch it into the lap."""
-        st = self._stitched_window(params, window, win)
+        st = self._stitched_window(params, window)
         st.stats["fit_time_s"] = fit_time_s
         return self._solution(
             params, st.w, st.res, st.lam_g, st.stats, self.solver_name, self.qp_name,
@@ -613,7 +623,6 @@ class Planner:
         self,
         params,
         window,
-        win: Any = None,
         *,
         after: _Stitched | None = None,
         outside: bool = True,
@@ -628,7 +637,7 @@ class Planner:
         base_w, base_lam = base.w, base.lam_g
         reason = self._no_grip_reason(params)
         if reason is None:
-            win, solver = self._window_solver(window, win)
+            win, solver = self._window_solver(window)
             if outside:
                 reason = self._outside_reason(win, params, last)
         if reason is not None:
@@ -734,15 +743,12 @@ class Planner:
         ``stop`` ends the turn.  Returns the lap with the windows that were kept
         stitched in (None: none was), every solved window's report
         (:func:`_window_report`) and their time [s]."""
-        from seqlap.window import make_window
-
         last = self._last
         done: _Stitched | None = None
         reports: list[dict[str, Any]] = []
         window_time_s = 0.0
         for span in spans:
-            win = make_window(self.nlp, *span)
-            windowed = self._stitched_window(params, span, win, after=done, outside=False)
+            windowed = self._stitched_window(params, span, after=done, outside=False)
             window_time_s += windowed.solve_time_s
             if windowed.status in CONVERGED:
                 slides = self._slides(windowed.w, last.beta_rad)
@@ -1046,6 +1052,18 @@ class Planner:
         # the Solution is this planner's own until returned: stamp its total here
         sol.stats["total_time_s"] = time.perf_counter() - t_start
         return sol
+
+
+def _kept(cache: OrderedDict, key: Any, build: Callable[[], Any], size: int) -> Any:
+    """``cache[key]``, built by ``build()`` when missing; the most recently used
+    ``size`` entries are kept."""
+    if key in cache:
+        cache.move_to_end(key)
+    else:
+        cache[key] = build()
+        while len(cache) > size:
+            cache.popitem(last=False)
+    return cache[key]
 
 
 def _window_report(

@@ -127,6 +127,17 @@ class Solution:
         """Number N of grid points (= intervals of the closed lap)."""
         return int(self.s_m.size)
 
+    def windows(self, key: str = "window") -> list[dict[str, Any]]:
+        """The reports (``s_start_m``, ``length_m``, ...) of the windows a replan
+        solved, from ``stats[key]``: ``"window"`` for a windowed replan (none when
+        it replanned the full lap instead), ``"window_first"`` for the windows a
+        full-lap replan solved first; one report for a single window, one per
+        window where changes far apart got a window each."""
+        info = self.stats.get(key) or {}
+        if not info or "full_lap" in info:
+            return []
+        return list(info.get("windows", [info]))
+
     def summary(self) -> dict[str, Any]:
         """Key numbers as a JSON-ready dict (SI units; non-finite numbers become None)."""
         usage = self.kamm_usage[np.isfinite(self.kamm_usage)]

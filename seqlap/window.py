@@ -348,8 +348,10 @@ def _steps_to(mask: np.ndarray, k: int, span: int, step: int) -> int | None:
     return int(hits[0]) + 1 if hits.size else None
 
 
-def make_window(nlp: CollocationNLP, s_start_m: float, length_m: float) -> Window:
-    """The window of the lap NLP ``nlp`` from ``s_start_m`` over ``length_m``.
+def window_span(nlp: CollocationNLP, s_start_m: float, length_m: float) -> tuple[int, int]:
+    """(k0, m): the first grid point and the number of intervals of the window of
+    the lap NLP ``nlp`` from ``s_start_m`` over ``length_m`` (what
+    :func:`make_window` builds), checked without building it.
 
     The start is rounded to the nearest grid point and the length up to whole
     intervals; s wraps around the lap.
@@ -373,6 +375,14 @@ def make_window(nlp: CollocationNLP, s_start_m: float, length_m: float) -> Windo
             f"window length {length_m:g} m covers the whole {lap:.0f} m lap: replan the full "
             "lap instead (no window)"
         )
+    return k0, m
+
+
+def make_window(nlp: CollocationNLP, s_start_m: float, length_m: float) -> Window:
+    """The window of the lap NLP ``nlp`` from ``s_start_m`` over ``length_m``
+    (rounded onto the grid by :func:`window_span`, whose InputError it raises)."""
+    n = nlp.n_intervals
+    k0, m = window_span(nlp, s_start_m, length_m)
     blocks = (k0 + np.arange(m + 1)) % n
     ngs, nb = nlp.n_g_stage, nlp.n_blk
     lbg = nlp.lbg.reshape(n, ngs)[blocks].copy()

@@ -250,6 +250,7 @@ def test_replan_with_an_automatic_window(planned) -> None:
     assert sol.status == "optimal" and sol.max_violation <= 1e-6
     info = sol.stats["window"]
     assert info["auto"] and "full_lap" not in info
+    assert sol.windows() == [info]
     # the window holds the patch, 150 m of lead before it and at least 300 m after it
     lead = _lead(planner, first, info, s_patch)
     assert info["m"] * planner.nlp.ds_m - lead >= 300.0
@@ -261,6 +262,7 @@ def test_replan_with_an_automatic_window(planned) -> None:
     full = planner.replan(0.9, window="auto")
     assert full.status == "optimal"
     assert full.stats["window"] == {"auto": True, "full_lap": "the changes span too much"}
+    assert full.windows() == []
     with pytest.raises(InputError, match="auto"):
         planner.replan(patch, window="everywhere")
 
@@ -364,6 +366,8 @@ def test_a_full_lap_replan_solves_a_window_around_each_of_two_changes_first(
     sol = staged.replan(patch)
     info = sol.stats["window_first"]
     first, second = info["windows"]
+    assert sol.windows("window_first") == [first, second] and sol.windows() == []
+    assert at_once.windows("window_first") == []
     assert [first["status"], second["status"], info["status"]] == ["optimal"] * 3
     assert first["s_start_m"] < second["s_start_m"]
     assert info["iterations"] == first["iterations"] + second["iterations"] > 0
@@ -379,6 +383,7 @@ def test_a_full_lap_replan_solves_a_window_around_each_of_two_changes_first(
     staged.adopt(own, friction=1.0)
     auto = staged.replan(patch, window="auto")
     windows = auto.stats["window"]["windows"]
+    assert auto.windows() == windows and len(windows) == 2
     assert auto.stats["window"]["auto"] is True and "full_lap" not in auto.stats["window"]
     assert [w["s_start_m"] for w in windows] == [first["s_start_m"], second["s_start_m"]]
     assert auto.status == "optimal" and auto.max_violation <= 1e-6
@@ -750,13 +755,35 @@ def test_a_planner_keeps_a_bounded_number_of_window_solvers() -> None:
     from seqlap.planner import WINDOW_SOLVERS_KEPT
 
     planner = Planner(Track.example(ds_m=10.0), "devbot", 1.0, solver="sqp")
-    first = planner._window_solver((0.0, 200.0))
+    win, first = planner._window_solver((0.0, 200.0))
+    assert first.nlp is win.nlp
+    # the same window, given by another start on its grid point: not built again
+    assert planner._window_solver((planner.nlp.ds_m / 3, 200.0)) == (win, first)
+    # a window of the same length elsewhere: the same solver, bound to that window
+    other, solver = planner._window_solver((400.0, 200.0))
+    assert solver is first and first.nlp is other.nlp and other is not win
+    assert planner._window_solver((0.0, 200.0)) == (win, first) and first.nlp is win.nlp
+    # one solver per length, the most recently used kept
     for k in range(1, WINDOW_SOLVERS_KEPT + 3):
-        planner._window_solver((50.0 * k, 200.0))
+        planner._window_solver((0.0, 200.0 + 10.0 * k))
         if k == 2:
-            assert planner._window_solver((0.0, 200.0)) is first  # reused, now the newest
-    assert len(planner._windows) == WINDOW_SOLVERS_KEPT
-    assert planner._window_solver((0.0, 200.0)) is not first  # dropped as the oldest, rebuilt
+            assert planner._window_solver((0.0, 200.0))[1] is first  # now the newest
+    assert len(planner._window_solvers) == WINDOW_SOLVERS_KEPT
+    assert planner._window_solver((0.0, 200.0))[1] is not first  # dropped, rebuilt
+
+
+def test_a_window_solver_is_rebound_only_to_a_window_of_its_structure() -> None:
+    from seqlap.errors import SeqlapError
+    from seqlap.window import make_window
+
+    planner = Planner(Track.example(ds_m=10.0), "devbot", 1.0, solver="sqp")
+    win, solver = planner._window_solver((0.0, 200.0))
+    longer = make_window(planner.nlp, 0.0, 250.0)
+    assert not win.nlp.shares_structure(longer.nlp)
+    assert not win.nlp.shares_structure(planner.nlp)
+    with pytest.raises(SeqlapError, match="rebind"):
+        solver.rebind(longer.nlp)
+    assert solver.nlp is win.nlp
 
 
 def test_block_one_states_are_pinned_with_block_zero(planned) -> None:

@@ -426,6 +426,21 @@ class SQPSolver:
         self._blas = ThreadpoolController()
         self.build_time_s = time.perf_counter() - t0
 
+    def rebind(self, nlp: CollocationNLP) -> None:
+        """Solve ``nlp`` from now on, an NLP of this one's structure
+        (:meth:`~seqlap.collocation.CollocationNLP.shares_structure`: a window of
+        the same length elsewhere on the lap), keeping the derivative functions, the
+        QP pattern and the back ends' symbolic factorisations; the QP layer's active
+        set, which belongs to the old NLP's last solve, is dropped.
+
+        Raises:
+            SeqlapError: ``nlp`` has another structure.
+        """
+        if not self.nlp.shares_structure(nlp):
+            raise SeqlapError("rebind: the NLP differs in more than its bounds and track")
+        self.nlp = self.lin.nlp = nlp
+        self.forget_active_set()
+
     def forget_active_set(self) -> None:
         """Drop the active set the QP layer keeps from the last QP of the last solve.
 
