@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import re
 import time
 
@@ -857,3 +858,35 @@ def test_a_window_first_whose_line_slides_leaves_the_full_lap_to_the_plan(
     assert "slides" in staged._slides(blocks.ravel(), own.beta_rad)
     blocks[5, i] = 0.99 * planner_module.SLIP_MIN_RAD / nlp.x_scale[i]
     assert staged._slides(blocks.ravel(), own.beta_rad) is None
+
+
+def test_the_damped_local_step_earns_a_bound_beyond_the_radius() -> None:
+    """A window after an oily patch (mu 0.1 on the line, the example at 10 m): the
+    local step (the Newton step on the collocation rows, which the radius does not
+    bound) is first damped to the radius; after LOCAL_GROW_AFTER accepted steps in
+    a row that it bounded with good ratios, its bound grows beyond the radius, and
+    it falls back to the radius at a rejected step or when the radius shrinks."""
+    from seqlap.sqp.solver import LOCAL_GROW_AFTER, LOCAL_GROW_RATIO
+
+    records: list[dict] = []
+    track = Track.example(ds_m=10.0)
+    planner = Planner(track, "devbot", 1.0, solver_options={"callback": records.append})
+    planner.solve()
+    k = track.n_points // 2
+    records.clear()
+    sol = planner.replan(
+        [CirclePatch(float(track.x_m[k]), float(track.y_m[k]), 10.0, 0.1)], window="auto"
+    )
+    assert sol.status == "optimal" and "full_lap" not in sol.stats["window"]
+    assert all(r["local_bound"] >= r["radius"] for r in records)
+    grown = next(i for i, r in enumerate(records) if r["local_bound"] > r["radius"])
+    good = [
+        r["accepted"] and r["note"] == "" and r["ratio"] > LOCAL_GROW_RATIO
+        and r["local_step"] > r["local_bound"]
+        for r in records[:grown]
+    ]  # fmt: skip
+    runs = "".join("1" if g else "0" for g in good)
+    assert "1" * LOCAL_GROW_AFTER in runs  # earned by such steps in a row
+    for before, after in itertools.pairwise(records):
+        if not before["accepted"] or after["radius"] < before["radius"]:
+            assert after["local_bound"] == after["radius"]

@@ -111,6 +111,20 @@ ACCEPTABLE_F_PROGRESS = 1e-10
 #: order there (the same step scaled by 0.5, 0.1, 0.01 gives ratios 0.77, 0.99,
 #: 1.00): the steps at a smaller radius are other steps, with the same ratio.
 STEADY_GROW = 3
+#: The damped local step (``SQPOptions.damp_local_step``) is bounded by the trust
+#: radius, until LOCAL_GROW_AFTER accepted steps in a row that it bounded had ratios
+#: above LOCAL_GROW_RATIO: from then on its bound doubles with each such step, and
+#: it falls back to the radius at a rejected step.  The radius rule sees the
+#: reduced step only, which stays inside the radius while the local step is cut
+#: to it: measured on Berlin's oil-spot window (from the SQP's own plan), the
+#: violation fell by about the radius per iteration (iterations 5-11 at a radius of
+#: 0.125 with ratios of 0.84-0.95, the local step shrinking from 0.65 to 0.08).
+#: With the bound doubled the window takes 15 iterations against 18, to the same
+#: lap; grown after one such step with ratios above 0.75 (the path changes from
+#: the second iteration) it took 24, after two above 0.75 16 (``docs/HISTORY.md``,
+#: stop 36).
+LOCAL_GROW_AFTER = 2
+LOCAL_GROW_RATIO = 0.85
 #: A step (scaled units) by which a variable that the augmentation held at its bound
 #: counts as moved off it by the QP (see ``SQPOptions.release_bounds``).
 RELEASED_STEP = 1e-8
@@ -227,7 +241,8 @@ class SQPOptions:
             overshot and the solve failed after 16; the oil-spot replan 20
             iterations (11 s) against 34 (22 s), to a lap 0.33 s lower;
             ``handling_track`` ``optimal`` in 99 iterations, to a lap 0.071 s above
-            IPOPT's, where it stopped at 150 (+0.036 s).
+            IPOPT's, where it stopped at 150 (+0.036 s).  The bound grows beyond
+            the radius after steps that it cut went well (``LOCAL_GROW_AFTER``).
         lagrangian_step: take a step that the merit and the objective rule reject
             when the Lagrangian with the QP's multipliers falls as predicted
             (:meth:`SQPSolver._lagrangian_step`, noted ``l-step``).  Measured
@@ -585,6 +600,9 @@ class SQPSolver:
         stalled = False
         boosts, nu_floor = 0, 0.0  # l1 weight raised where the merit stalled infeasible
         local_step = 0.0  # max |e| of the condensed local step (not bounded by the radius)
+        # the damped local step's bound (at least the radius) and the accepted steps
+        # in a row that it bounded with a ratio above LOCAL_GROW_RATIO
+        local_bound, good_damped = 0.0, 0
         steady = 0  # accepted steps in a row at the radius with a ratio in [0.25, 0.5]
         for it in range(opt.max_iter + 1):
             if need_lin:
@@ -611,8 +629,9 @@ class SQPSolver:
             wa = w[self.a_idx]
             lb = np.maximum(nlp.lbw[self.a_idx] - wa, -radius)
             ub = np.minimum(nlp.ubw[self.a_idx] - wa, radius)
+            local_bound = max(local_bound, radius)
             g_o, q_lin, q_exact, de0, local_rest = self._local_share(
-                lin, radius, nu_rows, viol0, local_step
+                lin, local_bound, nu_rows, viol0, local_step
             )
             q = q_lin.ravel() + (self.Q_aa @ wa)
             qp = self.structure.build(lin.H, q, lin.J_o, g_o, lb, ub, nu_o, lin.C)
@@ -638,6 +657,7 @@ class SQPSolver:
                 history.append(record)
                 self._emit(record)
                 radius *= 0.25
+                local_bound, good_damped = radius, 0
                 need_lin = False
                 z_warm = y_warm = None
                 if radius < opt.radius_min:
@@ -730,6 +750,7 @@ class SQPSolver:
             # rows the QP left violated (elastic): the linearisation is infeasible there
             record["elastic"] = int(np.count_nonzero(viol_lin_rows > ELASTIC_TOL))
             record["local_step"] = local_step
+            record["local_bound"] = local_bound  # what the local step was damped to
             record["released"] = released
             record["accepted"] = bool(accepted)
             history.append(record)
@@ -756,13 +777,23 @@ class SQPSolver:
                 lam_o = res.y.reshape(n, lin_.n_o)
                 z_warm, y_warm = res.z, res.y
                 need_lin = True
+                damped = opt.damp_local_step and local_step > local_bound
+                good_damped = (
+                    good_damped + 1 if damped and note == "" and ratio > LOCAL_GROW_RATIO else 0
+                )
+                if good_damped >= LOCAL_GROW_AFTER:
+                    local_bound *= 2.0
+                shrunk = radius
                 radius, steady = next_radius(
                     radius, step_inf, ratio, note in ("f-step", "l-step"), steady,
                     opt.radius_min, opt.radius_max,
                 )  # fmt: skip
+                if radius < shrunk:  # a poor step: the bound falls with the radius
+                    local_bound, good_damped = radius, 0
             else:
                 steady = 0
                 radius = 0.25 * max(step_inf, opt.radius_min)
+                local_bound, good_damped = radius, 0
                 need_lin = False
                 if radius < opt.radius_min or step_inf < 1e-14:
                     floor = self._boost(boosts, nu_rows, kkt)
@@ -822,14 +853,13 @@ class SQPSolver:
             return None
         return H, int(k.size)
 
-    def _local_share(
-        self, lin, radius: float, nu_rows: np.ndarray, viol0: np.ndarray, e_max: float
-    ):
-        """The QP's data for a local step damped to the trust region.
+    def _local_share(self, lin, bound: float, nu_rows: np.ndarray, viol0: np.ndarray, e_max: float):
+        """The QP's data for a local step damped to ``bound`` (the trust radius, or
+        more after steps that it bounded went well: ``LOCAL_GROW_AFTER``).
 
         The condensed local step e (the Newton step on the collocation and
         load-transfer rows) is not bounded by the radius; with
-        ``damp_local_step`` it is scaled by a = min(1, radius / max|e|), and the
+        ``damp_local_step`` it is scaled by a = min(1, bound / max|e|), and the
         model follows: the other rows' values g_o and the gradient (its part
         linear in e) take a*e, and the local rows keep (1 - a) of their violation,
         which the predicted reduction counts.  ``viol0`` (N, n_gs) are the rows'
@@ -838,9 +868,9 @@ class SQPSolver:
         local_rest the l1-weighted violation the local rows keep.
         """
         q_exact = lin.q_exact if lin.q_exact is not None else lin.q
-        if not self.options.damp_local_step or e_max <= radius:
+        if not self.options.damp_local_step or e_max <= bound:
             return lin.g_o, lin.q, q_exact, None, 0.0
-        cut = 1.0 - radius / e_max  # the share of e left out
+        cut = 1.0 - bound / e_max  # the share of e left out
         g_o = lin.g_o - cut * np.einsum("kol,kl->ko", lin.J_oc, lin.e)
         q_exact = q_exact - cut * lin.q_e
         q = self.lin.augmented_gradient(lin, g_o, q_exact) if lin.aug is not None else q_exact
