@@ -114,9 +114,11 @@ STEADY_GROW = 3
 #: The damped local step (``SQPOptions.damp_local_step``) is bounded by the trust
 #: radius, until LOCAL_GROW_AFTER accepted steps in a row that it bounded had ratios
 #: above LOCAL_GROW_RATIO: from then on its bound doubles with each such step, and
-#: it falls back to the radius at a rejected step.  The radius rule sees the
-#: reduced step only, which stays inside the radius while the local step is cut
-#: to it: measured on Berlin's oil-spot window (from the SQP's own plan), the
+#: it falls back to the radius at a rejected step and whenever the radius shrinks
+#: (a first version that kept it then held a bound of 1, a solve's first radius,
+#: through an example window's poor steps: 26 iterations against 15).  The radius
+#: rule sees the reduced step only, which stays inside the radius while the local
+#: step is cut to it: measured on Berlin's oil-spot window (from the SQP's own plan), the
 #: violation fell by about the radius per iteration (iterations 5-11 at a radius of
 #: 0.125 with ratios of 0.84-0.95, the local step shrinking from 0.65 to 0.08).
 #: With the bound doubled the window takes 15 iterations against 18, to the same
