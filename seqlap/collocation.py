@@ -181,6 +181,16 @@ class CollocationNLP:
             and (other.Q != self.Q).nnz == 0
         )
 
+    def stretch_regularisation(self, n_blocks: int) -> sp.csc_matrix:
+        """The regularisation matrix of a stretch of ``n_blocks`` of this NLP's
+        blocks (a window's NLP, :func:`seqlap.window.make_window`): the same for
+        every stretch of that length, so built once per length and kept (5-7 ms on
+        Berlin's 500 m windows)."""
+        key = ("stretch_Q", int(n_blocks))
+        if key not in self._nlp_cache:
+            self._nlp_cache[key] = _regularisation_matrix(self.model, int(n_blocks), self.u_scale)
+        return self._nlp_cache[key]
+
     # ---- structure the SQP exploits --------------------------------------------
     @property
     def local_vars(self) -> np.ndarray:

@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from seqlap.collocation import CollocationNLP, _regularisation_matrix
+from seqlap.collocation import CollocationNLP
 from seqlap.errors import InputError
 
 #: Fewest intervals a window may have.
@@ -410,23 +410,13 @@ def make_window(nlp: CollocationNLP, s_start_m: float, length_m: float) -> Windo
         ubw=nlp.ubw.reshape(n, nb)[blocks].ravel().copy(),
         lbg=lbg.ravel(),
         ubg=ubg.ravel(),
-        Q=_window_regularisation(nlp, m),
+        Q=nlp.stretch_regularisation(m + 1),
         track_params=nlp.track_params[blocks].copy(),
         n_lo_m=nlp.n_lo_m[blocks].copy(),
         n_hi_m=nlp.n_hi_m[blocks].copy(),
         _nlp_cache={},
     )
     return Window(full=nlp, k0=k0, m=m, blocks=blocks, nlp=sub)
-
-
-def _window_regularisation(nlp: CollocationNLP, m: int):
-    """The regularisation matrix of a window of ``m`` intervals of ``nlp`` (the same
-    for every window of that length; built once per length, 5-7 ms on Berlin's
-    500 m windows, and kept with the lap NLP's caches)."""
-    key = ("window_Q", m)
-    if key not in nlp._nlp_cache:
-        nlp._nlp_cache[key] = _regularisation_matrix(nlp.model, m + 1, nlp.u_scale)
-    return nlp._nlp_cache[key]
 
 
 def _grid_span(s_start_m: float, length_m: float, ds_m: float, n: int) -> tuple[int, int]:

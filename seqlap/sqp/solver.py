@@ -785,12 +785,12 @@ class SQPSolver:
                 )
                 if good_damped >= LOCAL_GROW_AFTER:
                     local_bound *= 2.0
-                shrunk = radius
+                radius_before = radius
                 radius, steady = next_radius(
                     radius, step_inf, ratio, note in ("f-step", "l-step"), steady,
                     opt.radius_min, opt.radius_max,
                 )  # fmt: skip
-                if radius < shrunk:  # a poor step: the bound falls with the radius
+                if radius < radius_before:  # a poor step: the bound falls with the radius
                     local_bound, good_damped = radius, 0
             else:
                 steady = 0
