@@ -38,8 +38,19 @@ def _assert_same_objective(qp, res) -> None:
     )
 
 
-def _pair(seed):
-    """A QP, its active set, and the QP after a local update of intervals CHANGED."""
+def _assert_whole_step(qp, out: local_qp._Condensed) -> None:
+    """The local QP's solution, with the outside's response, is the whole QP's step."""
+    ref = make_backend("clarabel", TIGHT).solve(qp)
+    res = make_backend("clarabel", TIGHT).solve(out.local)
+    assert res.status == "solved"
+    d = out.d0 + out.X @ res.z[out.ip]
+    d[out.iv] = res.z[: out.iv.size]
+    assert np.max(np.abs(d - ref.z[: qp.n_d])) < 1e-6
+
+
+def _pair(seed, changed=CHANGED):
+    """A QP, its active set, and the QP after a local update of the intervals
+    ``changed``."""
     rng = np.random.default_rng(seed)
     st = _structure()
     H, C, q, J, g = _data(rng)
@@ -48,7 +59,7 @@ def _pair(seed):
     asq = ActiveSetQP(make_backend("clarabel", TIGHT))
     assert asq.solve(qp0).status == "solved"
     q1, g1 = q.copy(), g.copy()
-    for k in CHANGED:
+    for k in changed:
         q1[k * NA : (k + 1) * NA] += rng.standard_normal(NA)
         g1[k] += rng.standard_normal(NO)
     qp1 = st.build(H, q1, J, g1, -box, box, 5.0, C)
@@ -58,7 +69,6 @@ def _pair(seed):
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_the_condensed_outside_gives_the_whole_qps_step(seed) -> None:
     qp, _, _ = _pair(seed)
-    ref = make_backend("clarabel", TIGHT).solve(qp)
     # the new QP's own active set outside the stretches: the local QP's step on
     # them must be the whole QP's
     asq = ActiveSetQP(make_backend("clarabel", TIGHT))
@@ -69,11 +79,29 @@ def test_the_condensed_outside_gives_the_whole_qps_step(seed) -> None:
     out = local_qp._condense(lay, qp, rows, bounds, win, 1e-10)
     assert isinstance(out, local_qp._Condensed)
     assert out.local.n_d < qp.n_d / 2
-    res = make_backend("clarabel", TIGHT).solve(out.local)
-    assert res.status == "solved"
-    d = out.d0 + out.X @ res.z[out.ip]
-    d[out.iv] = res.z[: out.iv.size]
-    assert np.max(np.abs(d - ref.z[: qp.n_d])) < 1e-6
+    _assert_whole_step(qp, out)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.usefixtures("small_lap")
+def test_two_stretches_couple_each_interface_only_within_its_chain(seed) -> None:
+    """Two stretches split the outside into two chains.  The outside's objective,
+    condensed onto the stretches' ends, couples the interface variables of one
+    chain only: the local QP's P holds no entries between the two chains' ends
+    (a dense interface block made PIQP slower), and its step is still the whole
+    QP's."""
+    changed = np.array([6, 7, 26, 27])
+    qp, _, _ = _pair(seed, changed)
+    asq = ActiveSetQP(make_backend("clarabel", TIGHT))
+    asq.solve(qp)
+    win = local_qp.stretches(changed, qp.blocks, margin=2)
+    assert int(np.count_nonzero(np.diff(win.astype(int)) == 1)) == 2  # two stretches
+    out = local_qp._condense(_KKTLayout(qp), qp, asq._rows, asq._bounds, win, 1e-10)
+    assert isinstance(out, local_qp._Condensed)
+    k = out.ip.size
+    block = out.local.P[out.ip][:, out.ip]
+    assert block.nnz < k * (k + 1) // 2
+    _assert_whole_step(qp, out)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

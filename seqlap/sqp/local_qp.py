@@ -224,7 +224,12 @@ def _condense(
     cols = np.concatenate([iv, nd + slacks])
     P_loc = sp.triu(v.P_upper[iv][:, iv], format="coo")
     ip = pos[iface]
+    # V(p) couples only the interface variables of one chain of the outside: S is
+    # zero between chains, and those zeros stay out of P's pattern (a dense block
+    # of them made PIQP factorise the interface as one clique)
     ii, jj = np.triu_indices(k)
+    coupled = (S[ii, jj] != 0.0) | (ii == jj)
+    ii, jj = ii[coupled], jj[coupled]
     n_z = cols.size
     P = sp.csc_matrix(
         (
