@@ -163,6 +163,7 @@ class PolygonPatch:
             )
         if not np.all(np.isfinite(corners)):
             raise InputError(f"polygon vertices must be finite numbers, got {self.vertices!r}")
+        _check_simple_polygon(corners)
         object.__setattr__(self, "vertices", tuple((float(x), float(y)) for x, y in corners))
         object.__setattr__(self, "mu", _check_mu(self.mu, "polygon mu"))
 
@@ -176,6 +177,32 @@ class PolygonPatch:
         """(x_min, x_max, y_min, y_max) in m: no point outside it is changed."""
         x, y = np.asarray(self.vertices).T
         return float(x.min()), float(x.max()), float(y.min()), float(y.max())
+
+
+def _check_simple_polygon(corners: np.ndarray) -> None:
+    """Refuse (K, 2) polygon corners (m) that enclose no area or whose edges cross: which
+    points such a polygon holds depends on a fill rule, not on what was meant.  A
+    repeated corner (the first one again at the end, say) is allowed."""
+    from seqlap.track import _first_self_intersection
+
+    distinct = corners[np.any(corners != np.roll(corners, 1, axis=0), axis=1)]
+    if len(distinct) >= 3:  # the centred corners' singular values: one is 0 on a line
+        spread = np.linalg.svd(distinct - distinct.mean(axis=0), compute_uv=False)
+    if len(distinct) < 3 or not spread[1] > 1e-9 * spread[0]:
+        raise InputError(
+            f"polygon {corners.tolist()} encloses no area (fewer than 3 distinct corners, or "
+            "all on one line); give at least 3 corners [x, y] (metres) around the patch"
+        )
+    crossing = _first_self_intersection(distinct)
+    if crossing is not None:
+        i, j = crossing
+        k = len(distinct)
+        raise InputError(
+            f"polygon {corners.tolist()}: its edge from {distinct[i].tolist()} to "
+            f"{distinct[(i + 1) % k].tolist()} crosses the edge from {distinct[j].tolist()} "
+            f"to {distinct[(j + 1) % k].tolist()}; list the corners in order around the "
+            "patch (clockwise or anticlockwise)"
+        )
 
 
 @dataclass(frozen=True)
@@ -454,11 +481,27 @@ def _raise_bad_line(path: Path, delimiter: str, columns: tuple[str, ...]) -> Non
 
 def _read_json(path: Path, missing: str) -> Any:
     """The parsed JSON of ``path``; an InputError naming the file (``missing`` says
-    what to do when it does not exist), the line and column of invalid JSON."""
+    what to do when it does not exist), the line and column of invalid JSON, or a key
+    given twice in one object (JSON would keep the last one without a word)."""
     if not path.is_file():
         raise InputError(f"{path}: {missing}")
+
+    def unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+        obj = dict(pairs)
+        if len(obj) == len(pairs):
+            return obj
+        seen: set[str] = set()
+        for key, _ in pairs:
+            if key in seen:
+                break
+            seen.add(key)
+        raise InputError(
+            f"{path}: key {key!r} appears twice in one object (JSON keeps only the last, "
+            "the first would be ignored); keep one of them"
+        )
+
     try:
-        return json.loads(path.read_text())
+        return json.loads(path.read_text(), object_pairs_hook=unique_keys)
     except json.JSONDecodeError as exc:
         raise InputError(
             f"{path}, line {exc.lineno} column {exc.colno}: invalid JSON ({exc.msg})"

@@ -287,6 +287,29 @@ def test_polygon_patch():
         PolygonPatch(((0, 0), (1, 1)), 0.5)
 
 
+@pytest.mark.parametrize(
+    ("vertices", "match"),
+    [
+        # two corners of a square swapped: a bowtie, two triangles instead of the square
+        (
+            ((0, 0), (4, 4), (4, 0), (0, 4)),
+            r"its edge from \[0.0, 0.0\] to \[4.0, 4.0\] crosses the edge from "
+            r"\[4.0, 0.0\] to \[0.0, 4.0\]; list the corners in order",
+        ),
+        (((0, 0), (2, 2), (5, 5)), "encloses no area"),
+        (((3, 3), (3, 3), (3, 3)), "encloses no area"),
+    ],
+)
+def test_a_polygon_that_crosses_itself_or_encloses_nothing_is_refused(vertices, match):
+    with pytest.raises(InputError, match=match):
+        PolygonPatch(vertices, 0.5)
+
+
+def test_a_polygon_may_repeat_its_first_corner_at_the_end():
+    closed = PolygonPatch(((0, 0), (4, 0), (4, 4), (0, 4), (0, 0)), 0.5)
+    np.testing.assert_allclose(FrictionMap.constant(1.0).patched([closed]).mu(2.0, 2.0), 0.5)
+
+
 def test_scale_and_patch_order():
     circle = CirclePatch(0.0, 0.0, 1.0, 0.6)
     scale = ScalePatch(0.5)
@@ -427,6 +450,10 @@ def test_load_scenario(tmp_path):
         ({"friction": {"tpamap": "a.csv"}}, r"key 'friction': expected"),
         ({"friction": {"tpamap": "a.csv", "tpadata": "a.json"}}, r"a.csv: file not found"),
         ({"update": [{"scale": 0.9}, {"cirle": 1}]}, r"key 'update': update entry 1"),
+        (
+            {"update": [{"polygon": [[0, 0], [4, 4], [4, 0], [0, 4]], "mu": 0.5}]},
+            r"key 'update': update entry 0: polygon .* crosses the edge",
+        ),
     ],
 )
 def test_bad_scenarios(tmp_path, overrides, match):
@@ -446,6 +473,22 @@ def test_scenario_not_json(tmp_path):
         load_scenario(path)
     with pytest.raises(InputError, match="scenario file not found"):
         load_scenario(tmp_path / "missing.json")
+
+
+def test_a_key_given_twice_is_refused_not_overwritten(tmp_path):
+    # json.loads keeps the last of two equal keys: the first update (or mu) was dropped
+    path = write_scenario(tmp_path)
+    text = path.read_text()
+    path.write_text(text[:-1] + ', "update": [{"scale": 0.9}]}')
+    with pytest.raises(InputError, match=r"case.json: key 'update' appears twice in one object"):
+        load_scenario(path)
+    path.write_text(text.replace('"mu": 0.7', '"mu": 0.7, "mu": 0.3'))
+    with pytest.raises(InputError, match=r"case.json: key 'mu' appears twice"):
+        load_scenario(path)
+    (tmp_path / "m_tpamap.csv").write_text("# x_m;y_m\n0;0\n0.5;0\n")
+    (tmp_path / "m_tpadata.json").write_text('{"0": [1.0], "1": [0.5], "0": [0.2]}')
+    with pytest.raises(InputError, match=r"m_tpadata.json: key '0' appears twice"):
+        FrictionMap.from_tpa(tmp_path / "m_tpamap.csv", tmp_path / "m_tpadata.json")
 
 
 # ----------------------------------------------------------------------------- wheel fit
