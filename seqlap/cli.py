@@ -303,23 +303,30 @@ def _load_track(path: str | None, ds: float | None, vehicle: Any):
 
     if ds is not None and not ds > 0:
         raise InputError(f"--ds {ds}: the grid step must be a positive number of metres")
-    from_vehicle = ds is None and vehicle.discretisation is not None
+    disc = vehicle.discretisation
+    from_vehicle = ds is None and disc is not None
     if from_vehicle:
-        ds = vehicle.discretisation.ds_m
+        ds = disc.ds_m
     ds_m = 3.0 if ds is None else float(ds)
     try:
         if path is None:
             return Track.example(ds_m=ds_m)
-        disc = vehicle.discretisation
         smoothing = disc.smoothing if disc is not None else None
         return Track.from_csv(path, ds_m=ds_m, smoothing=smoothing)
     except InputError as exc:
-        if not from_vehicle:
+        if disc is None or (path is None and not from_vehicle):
             raise
-        raise InputError(
-            f"{exc} (ds = {ds_m:g} m and the smoothing are the vehicle {vehicle.name!r}'s "
-            "[discretisation]; change them there or pass --ds)"
-        ) from None
+        # plan has no --smoothing: a CSV track's smoothing is the vehicle's whenever it
+        # has a [discretisation], also with --ds (the example keeps its own smoothing)
+        taken = [f"ds = {ds_m:g} m"] if from_vehicle else []
+        if path is not None:
+            taken.append(f"smoothing = {disc.smoothing:g} m^2")
+        both = len(taken) == 2
+        note = (
+            f"{' and '.join(taken)} {'are' if both else 'is'} the vehicle {vehicle.name!r}'s "
+            f"[discretisation]; change {'them' if both else 'it'} there"
+        ) + (" or pass --ds" if from_vehicle else "")
+        raise InputError(f"{exc} ({note})") from None
 
 
 def patches_off_track(track: Any, patches: Sequence[Any]) -> list[str]:

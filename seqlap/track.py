@@ -65,6 +65,8 @@ _ADAPT_SIGMA_M = 4.0  # standard deviation (m) of the Gaussian pre-filter
 _ADAPT_RADIUS_M = 25.0  # pre-filter the points within this arc length (m) of tight places
 _GRAZE_M = 2.0  # a normal missing the boundary by at most this much (m) still measures it
 _EXAMPLE_SMOOTHING = 0.1  # the example is exact geometry: fit it closely (m^2)
+# a smoothed line shorter than this share of the raw one has collapsed (to a point)
+_COLLAPSED_SHARE = 1e-3
 # a closing segment longer than this many median spacings, and than this many times the
 # longest other segment, means the file is open (cut short), not a closed circuit
 _OPEN_GAP_MEDIANS = 10.0
@@ -417,9 +419,10 @@ def _read_track_csv(path: Path) -> tuple[FloatArray, NDArray[np.int_]]:
             try:
                 value = float(token)
             except ValueError:
+                header = "" if rows else " (a header line must start with '#')"
                 raise InputError(
                     f"{path}, line {line_no}: {label} is {token!r}, not a number; "
-                    f"every row must hold 4 numbers ({_CSV_COLUMNS})"
+                    f"every row must hold 4 numbers ({_CSV_COLUMNS}){header}"
                 ) from None
             if not math.isfinite(value):
                 raise InputError(
@@ -451,7 +454,13 @@ def _build_track(
     where: _Where,
 ) -> Track:
     """Validate raw points, smooth the line, sample the grid and re-measure the widths."""
-    smoothing = DEFAULT_SMOOTHING if smoothing is None else float(smoothing)
+    try:
+        smoothing = DEFAULT_SMOOTHING if smoothing is None else float(smoothing)
+    except (TypeError, ValueError):
+        raise InputError(
+            f"{source}: smoothing must be a number (m^2, default {DEFAULT_SMOOTHING:g}), "
+            f"got {smoothing!r}"
+        ) from None
     if not math.isfinite(smoothing) or smoothing < 0.0:
         raise InputError(
             f"{source}: smoothing must be a finite number >= 0 (m^2), got {smoothing!r}"
@@ -776,6 +785,14 @@ def _smooth_line(
     speed = np.hypot(dx, dy).reshape(n_sub, 3)
     s_edges = np.concatenate(([0.0], np.cumsum(half * speed @ weights)))
     length = float(s_edges[-1])
+    if not length > _COLLAPSED_SHARE * float(s_interp[-1]):
+        # FITPACK's answer to a smoothing above the line's whole spread: a constant fit,
+        # the lap shrunk to a point (or nearly), with no arc length to sample
+        raise InputError(
+            f"{source}: the smoothing {smoothing:g} m^2 is so large that the spline "
+            f"shrinks the {float(s_interp[-1]):.0f} m centre line to {length:.3g} m; use "
+            f"a smaller smoothing value (the default is {DEFAULT_SMOOTHING:g})"
+        )
     correction = interpolate.CubicSpline(s_edges, u_edges - s_edges / length, bc_type="periodic")
     line = _ArcLengthSpline(tck=tck, length_m=length, correction=correction)
 

@@ -265,6 +265,23 @@ def test_an_update_past_the_mu_limit_is_refused_before_the_first_plan(tmp_path, 
     assert "initial plan" not in err  # no solve ran
 
 
+def test_a_track_error_from_the_vehicles_smoothing_says_so(tmp_path, capsys) -> None:
+    # plan has no --smoothing: with --ds the vehicle's smoothing still applies to a CSV
+    from seqlap.vehicle import load_vehicle, vehicle_to_toml
+
+    vehicle = tmp_path / "car.toml"
+    vehicle.write_text(
+        vehicle_to_toml(load_vehicle("devbot")) + "\n[discretisation]\nds = 3.0\nsmoothing = 1e9\n"
+    )
+    track = _example_scenario(tmp_path, 1.0, []).parent / "example.csv"
+    assert main(["plan", str(track), "--vehicle", str(vehicle), "--ds", "10", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "smoothing 1e+09 m^2 is so large" in err and "Traceback" not in err
+    assert (
+        "(smoothing = 1e+09 m^2 is the vehicle 'devbot''s [discretisation]; change it there)" in err
+    )
+
+
 def test_patches_off_track_names_only_the_patches_that_miss() -> None:
     from seqlap.cli import patches_off_track
     from seqlap.friction import CirclePatch, ScalePatch

@@ -307,6 +307,23 @@ def test_bad_smoothing_and_arrays() -> None:
         Track.from_points(pts[:, 0], y, w, w)
 
 
+def test_a_smoothing_that_collapses_the_line_is_refused() -> None:
+    pts = _stadium()
+    w = np.full(len(pts), 4.0)
+    # FITPACK's constant fit: the lap shrinks to a point (a scipy ValueError before)
+    with pytest.raises(InputError, match=r"smoothing 1e\+09 m\^2 is so large that the spline "):
+        Track.from_points(pts[:, 0], pts[:, 1], w, w, smoothing=1e9)
+    with pytest.raises(InputError, match=r"arrays: smoothing must be a number .*, got 'a'"):
+        Track.from_points(pts[:, 0], pts[:, 1], w, w, smoothing="a")  # type: ignore[arg-type]
+
+
+def test_a_header_without_hash_is_named_as_such(tmp_path: Path) -> None:
+    path = _write(tmp_path, _stadium_rows())
+    path.write_text(path.read_text().lstrip("# "))
+    with pytest.raises(InputError, match=r"line 1: x_m is 'x_m'.*header line must start with '#'"):
+        Track.from_csv(path)
+
+
 # --------------------------------------------------------------------- CLI
 def test_cli_writes_the_summary(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     csv = _write(tmp_path, _stadium_rows())
