@@ -297,38 +297,6 @@ def _cmd_replan(args: argparse.Namespace) -> int:
     return _finish(summary, args, statuses)
 
 
-def _load_track(path: str | None, ds: float | None, vehicle: Any):
-    """The track of a ``plan`` call: the CSV, or the built-in example."""
-    from seqlap.track import Track
-
-    if ds is not None and not ds > 0:
-        raise InputError(f"--ds {ds}: the grid step must be a positive number of metres")
-    disc = vehicle.discretisation
-    from_vehicle = ds is None and disc is not None
-    if from_vehicle:
-        ds = disc.ds_m
-    ds_m = 3.0 if ds is None else float(ds)
-    try:
-        if path is None:
-            return Track.example(ds_m=ds_m)
-        smoothing = disc.smoothing if disc is not None else None
-        return Track.from_csv(path, ds_m=ds_m, smoothing=smoothing)
-    except InputError as exc:
-        if disc is None or (path is None and not from_vehicle):
-            raise
-        # plan has no --smoothing: a CSV track's smoothing is the vehicle's whenever it
-        # has a [discretisation], also with --ds (the example keeps its own smoothing)
-        taken = [f"ds = {ds_m:g} m"] if from_vehicle else []
-        if path is not None:
-            taken.append(f"smoothing = {disc.smoothing:g} m^2")
-        both = len(taken) == 2
-        note = (
-            f"{' and '.join(taken)} {'are' if both else 'is'} the vehicle {vehicle.name!r}'s "
-            f"[discretisation]; change {'them' if both else 'it'} there"
-        ) + (" or pass --ds" if from_vehicle else "")
-        raise InputError(f"{exc} ({note})") from None
-
-
 def patches_off_track(track: Any, patches: Sequence[Any]) -> list[str]:
     """One message per circle or polygon patch that covers no grid point of ``track``
     anywhere across its width: the planner sees friction there only, so such a patch
@@ -395,7 +363,7 @@ def _progress(args: argparse.Namespace):
 
 def _make_planner(args: argparse.Namespace, track_path: str | None, friction: Any):
     from seqlap.friction import FrictionBasis
-    from seqlap.planner import Planner
+    from seqlap.planner import Planner, track_for_vehicle
     from seqlap.vehicle import load_vehicle
 
     vehicle = load_vehicle(args.vehicle)
@@ -403,7 +371,7 @@ def _make_planner(args: argparse.Namespace, track_path: str | None, friction: An
         basis = FrictionBasis(erode_m=args.friction_erode)
     except InputError as exc:
         raise InputError(f"--friction-erode {args.friction_erode}: {exc}") from None
-    track = _load_track(track_path, args.ds, vehicle)
+    track = track_for_vehicle(track_path, vehicle, args.ds, ds_name="--ds")
     if args.solver == "sqp":
         options: dict[str, Any] = {"callback": _progress(args)}
     else:

@@ -269,6 +269,41 @@ def _window_argument(window: Any) -> tuple[float, float] | str | None:
     return float(values[0]), float(values[1])
 
 
+def track_for_vehicle(
+    path: str | Path | None, vehicle: Vehicle, ds: float | None = None, ds_name: str = "ds"
+) -> Track:
+    """The track CSV at ``path`` (the built-in example when None) prepared for
+    ``vehicle``: on the grid step ``ds`` [m], else the vehicle's ``[discretisation]``
+    ds, else 3 m; a CSV's centre line smoothed by the vehicle's ``[discretisation]``
+    smoothing [m^2] when it has one (the example keeps its own).  An error in
+    preparing the track says which of those came from the vehicle; ``ds_name`` is
+    how the caller names ds in that message (``--ds`` on the command line)."""
+    if ds is not None and not ds > 0:
+        raise InputError(f"{ds_name} {ds}: the grid step must be a positive number of metres")
+    disc = vehicle.discretisation
+    from_vehicle = ds is None and disc is not None
+    if from_vehicle:
+        ds = disc.ds_m
+    ds_m = 3.0 if ds is None else float(ds)
+    try:
+        if path is None:
+            return Track.example(ds_m=ds_m)
+        smoothing = disc.smoothing if disc is not None else None
+        return Track.from_csv(path, ds_m=ds_m, smoothing=smoothing)
+    except InputError as exc:
+        if disc is None or (path is None and not from_vehicle):
+            raise
+        taken = [f"ds = {ds_m:g} m"] if from_vehicle else []
+        if path is not None:
+            taken.append(f"smoothing = {disc.smoothing:g} m^2")
+        both = len(taken) == 2
+        note = (
+            f"{' and '.join(taken)} {'are' if both else 'is'} the vehicle {vehicle.name!r}'s "
+            f"[discretisation]; change {'them' if both else 'it'} there"
+        ) + (f" or pass {ds_name}" if from_vehicle else "")
+        raise InputError(f"{exc} ({note})") from None
+
+
 class Planner:
     """Time-optimal lap planner for one track, vehicle and model.
 
@@ -277,7 +312,8 @@ class Planner:
         vehicle: a :class:`~seqlap.vehicle.Vehicle`, a preset name or a TOML path.
         friction: a :class:`~seqlap.friction.FrictionMap` or a constant mu (default 1).
         model: vehicle-model variant (see :data:`seqlap.model.MODELS`).
-        ds: grid step [m] when ``track`` is a path (default 3.0).
+        ds: grid step [m] when ``track`` is a path (default: the vehicle's
+            ``[discretisation]`` ds, else 3.0; see :func:`track_for_vehicle`).
         solver: ``sqp`` (default) or ``ipopt`` (the reference).
         qp: QP back end of the SQP (``piqp``, the default, ``clarabel``, ``osqp``, ``cvxpy``).
         tyres: ``extended`` or ``simple``.
@@ -370,7 +406,7 @@ class Planner:
                 )
             self.track = track
         elif isinstance(track, (str, Path)):
-            self.track = Track.from_csv(track, ds_m=3.0 if ds is None else float(ds))
+            self.track = track_for_vehicle(track, self.vehicle, ds, ds_name="ds")
         else:
             raise InputError(
                 f"track must be a Track or the path of a track CSV, got {type(track).__name__}"

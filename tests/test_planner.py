@@ -62,3 +62,30 @@ def test_a_refused_replan_leaves_the_planner_as_it_was(track) -> None:
     with pytest.raises(InputError, match=r"window length -100 m is under"):
         planner.replan(patch, window=(0.0, -100.0))
     assert planner.friction is before[0] and planner._fit_result is before[1]
+
+
+def test_a_track_path_is_prepared_on_the_vehicles_discretisation(tmp_path) -> None:
+    """The library prepares a track CSV as the command line does: on the vehicle's
+    ``[discretisation]`` ds unless ds is given, smoothed by its smoothing (the
+    Planner used 3 m and the default smoothing, whatever the vehicle said)."""
+    from seqlap.planner import track_for_vehicle
+    from seqlap.track import _example_points
+    from seqlap.vehicle import load_vehicle, vehicle_to_toml
+
+    path = tmp_path / "example.csv"
+    np.savetxt(path, np.column_stack(_example_points()), delimiter=",", header="x,y,wr,wl")
+    toml = tmp_path / "car.toml"
+    toml.write_text(
+        vehicle_to_toml(load_vehicle("devbot")) + "\n[discretisation]\nds = 20.0\nsmoothing = 1.0\n"
+    )
+    car = load_vehicle(toml)
+    assert track_for_vehicle(path, car).ds_m == pytest.approx(20.0, rel=0.05)
+    assert track_for_vehicle(path, car, 25.0).ds_m == pytest.approx(25.0, rel=0.05)
+    assert track_for_vehicle(path, load_vehicle("devbot"), 25.0).ds_m == pytest.approx(
+        25.0, rel=0.05
+    )
+    planner = Planner(path, car, solver_options={"callback": None})
+    assert planner.track.ds_m == pytest.approx(20.0, rel=0.05)
+    toml.write_text(toml.read_text().replace("smoothing = 1.0", "smoothing = 1e9"))
+    with pytest.raises(InputError, match=r"smoothing = 1e\+09 m\^2 are the vehicle .* or pass ds"):
+        Planner(path, load_vehicle(toml))
