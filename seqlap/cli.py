@@ -240,6 +240,13 @@ def _cmd_replan(args: argparse.Namespace) -> int:
     planner = _make_planner(args, str(scenario.track_path), scenario.friction)
     for warning in patches_off_track(planner.track, scenario.update):
         print(f"seqlap replan: warning: {scenario.source}: {warning}", file=sys.stderr)
+    if not scenario.update:
+        print(
+            f"seqlap replan: warning: {scenario.source}: no 'update' (or an empty one), so "
+            "the replan has the first friction and repeats the plan; give the update as a "
+            "list of patches",
+            file=sys.stderr,
+        )
     # the update's map is fitted once now, so that an update the fit refuses (a scale
     # that multiplies mu past its limit) is an error before the first plan, not after it
     try:

@@ -161,6 +161,16 @@ def test_replan_scenario(tmp_path: Path) -> None:
     assert auto["lap_time_s"] == pytest.approx(second["lap_time_s"], abs=0.05)
 
 
+def test_a_scenario_without_an_update_is_replanned_with_a_warning(tmp_path, capsys) -> None:
+    # an empty update is allowed (the replan repeats the plan), but said
+    path = _example_scenario(tmp_path, 1.0, [])
+    assert main(["replan", str(path), "--ds", "20", "--quiet", "--summary", "-"]) == 0
+    captured = capsys.readouterr()
+    assert f"warning: {path}: no 'update' (or an empty one)" in captured.err
+    summary = json.loads(captured.out)
+    assert summary["replan"]["lap_time_s"] == pytest.approx(summary["initial"]["lap_time_s"])
+
+
 def test_an_sqp_replan_goes_through_the_window_first_unless_told(tmp_path: Path) -> None:
     x, y, _, _ = _example_points()
     k = len(x) // 3
