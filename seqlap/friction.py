@@ -364,16 +364,25 @@ def _grid_step(values: np.ndarray) -> float | None:
     return step
 
 
+def _first_duplicate(x_m: np.ndarray, y_m: np.ndarray) -> tuple[int, int] | None:
+    """Indices (i < j) of two points at the same position, or None."""
+    order = np.lexsort((y_m, x_m))
+    repeated = np.flatnonzero((np.diff(x_m[order]) == 0) & (np.diff(y_m[order]) == 0))
+    if not repeated.size:
+        return None
+    first, second = sorted(int(i) for i in order[repeated[0] : repeated[0] + 2])
+    return first, second
+
+
 def _make_lookup(
     x_m: np.ndarray, y_m: np.ndarray, mu: np.ndarray, reach_m: float | None, source: str
 ) -> _Lookup:
     """A grid lookup if the points lie on a regular grid of moderate size, else a KD-tree."""
     if reach_m is not None and (not _is_number(reach_m) or not reach_m > 0):
         raise InputError(f"{source}: reach_m must be > 0 (metres) or None, got {reach_m!r}")
-    order = np.lexsort((y_m, x_m))
-    repeated = np.flatnonzero((np.diff(x_m[order]) == 0) & (np.diff(y_m[order]) == 0))
-    if repeated.size:
-        first, second = sorted(int(i) for i in order[repeated[0] : repeated[0] + 2])
+    pair = _first_duplicate(x_m, y_m)
+    if pair is not None:
+        first, second = pair
         raise InputError(
             f"{source}: data rows {first} and {second} (0-based) are the same cell "
             f"({x_m[first]:.3f}, {y_m[first]:.3f}); remove the duplicate"
@@ -641,6 +650,14 @@ class FrictionMap:
         """
         tpamap, tpadata = Path(tpamap), Path(tpadata)
         xy = _read_table(tpamap, ";", ("x_m", "y_m"))
+        pair = _first_duplicate(xy[:, 0], xy[:, 1])
+        if pair is not None:
+            # the tpamap's fault, before the tpadata is read (its rows are the cells')
+            raise InputError(
+                f"{tpamap}: cells {pair[0]} and {pair[1]} (0-based data rows) are at the "
+                f"same position ({xy[pair[0], 0]:.3f}, {xy[pair[0], 1]:.3f}); remove one "
+                "(and renumber the tpadata's rows after it)"
+            )
         mu = _read_tpadata(tpadata, xy.shape[0])
         return cls.from_points(
             xy[:, 0],

@@ -175,6 +175,15 @@ def test_duplicate_cells_rejected():
         FrictionMap.from_points([0.0, 0.5, 0.0], [0.0, 0.0, 0.0], [1.0, 1.0, 0.5])
 
 
+def test_tpamap_duplicate_cell_blames_the_tpamap(tmp_path):
+    tpamap, tpadata = tmp_path / "t_tpamap.csv", tmp_path / "t_tpadata.json"
+    tpamap.write_text("# x_m;y_m\n0;0\n0.5;0\n0;0\n")
+    tpadata.write_text('{"0": [1.0], "1": [1.0], "2": [0.5]}')
+    with pytest.raises(InputError, match=r"t_tpamap\.csv: cells 0 and 2 .* same position") as err:
+        FrictionMap.from_tpa(tpamap, tpadata)
+    assert "tpadata.json" not in str(err.value)
+
+
 def test_plain_csv_gridded_and_scattered(tmp_path):
     gridded = tmp_path / "grid.csv"
     gridded.write_text("# x_m,y_m,mu\n0,0,0.8\n1,0,0.9\n0,1,1.0\n1,1,1.1\n")

@@ -265,7 +265,12 @@ def _solve_by_components(K: sp.csc_matrix, K0: sp.csc_matrix, B: sp.csc_matrix):
     and left-out rows are 1x1 blocks), refined against the unregularised K0 (upper
     triangle).  Returns (x, bad): ``bad`` lists the indices of the components whose
     solve is not exact (dependent held rows, on a chain whose guess does not fit its
-    held ends)."""
+    held ends).
+
+    Both matrices are permuted once so that each component is a diagonal block (its
+    indices kept in their order), which is then a contiguous slice: slicing every
+    component out of the unpermuted matrices took 40 % of the rain onset's condensing.
+    """
     from scipy.sparse.csgraph import connected_components
 
     Kn = K.copy()
@@ -282,21 +287,27 @@ def _solve_by_components(K: sp.csc_matrix, K0: sp.csc_matrix, B: sp.csc_matrix):
     Bs = Br[single].tocoo()
     x[single[Bs.row], Bs.col] = Bs.data / Kn.diagonal()[single[Bs.row]]
     order = np.argsort(label, kind="stable")
-    bounds = np.concatenate([[0], np.cumsum(sizes)])
+    starts = np.concatenate([[0], np.cumsum(sizes)])
+    new_index = np.empty_like(order)
+    new_index[order] = np.arange(order.size)
+    K_upper = _permuted(Kn, order, new_index)
+    K0_full = (K0 + K0.T - sp.diags(K0.diagonal())).tocsc()
+    K_full = _permuted(K0_full, order, new_index).tocsr()
+    B_perm = Br[order]
     for c in np.flatnonzero(sizes > 1):
-        idx = order[bounds[c] : bounds[c + 1]]
-        Bc = Br[idx]
+        a, b = starts[c], starts[c + 1]
+        idx = order[a:b]
+        Bc = B_perm[a:b]
         cols = np.unique(Bc.indices)
         if cols.size == 0:
             continue
         Bd = Bc[:, cols].toarray()
         try:
-            solver = qdldl.Solver(Kn[idx][:, idx], upper=True)
+            solver = qdldl.Solver(K_upper[a:b, a:b], upper=True)
         except (ValueError, RuntimeError):
             bad.append(idx)
             continue
-        K0u = K0[idx][:, idx]
-        K0c = (K0u + K0u.T - sp.diags(K0u.diagonal())).tocsr()
+        K0c = K_full[a:b, a:b]
         # the first column (p = 0) first: a singular chain shows there
         x0, res0 = refined_solve(solver.solve, K0c, Bd[:, 0], steps=3, stop_tol=1e-10)
         if not res0 <= 1e-9:
@@ -308,3 +319,13 @@ def _solve_by_components(K: sp.csc_matrix, K0: sp.csc_matrix, B: sp.csc_matrix):
             continue
         x[np.ix_(idx, cols)] = np.column_stack([x0, Xp])
     return x, bad
+
+
+def _permuted(M: sp.csc_matrix, order: np.ndarray, new_index: np.ndarray) -> sp.csc_matrix:
+    """P M P' for the permutation that takes index ``order[i]`` to i
+    (``new_index[order[i]] = i``), for M (CSC, sorted) whose entries each lie within
+    one connected component, ``order`` listing the components' indices in turn, each
+    in increasing order.  Within a column the renamed rows then stay sorted (and an
+    upper triangle stays upper), so no sort is needed."""
+    G = M[:, order]
+    return sp.csc_matrix((G.data, new_index[G.indices], G.indptr), shape=M.shape)
