@@ -1,14 +1,16 @@
 """Cold solves and replans on generated circuits: the SQP against IPOPT off the shared data.
 
     python benchmarks/synthetic_circuits.py [--seeds 0-7] [--updates 4] [--out FILE.md]
+        [--vehicle devbot] [--model double_track]
 
 Each seed draws a closed circuit (a radius of 120-320 m modulated by random harmonics
 2-10, corners down to a 14 m radius, clockwise or anticlockwise; widths 7-14 m
-varying along the lap; 1-2.5 km), prepared at ds = 3 m.  devbot, double track,
-mu = 1: the SQP (no IPOPT fallback) and IPOPT each solve it cold from the default
-guess, one row per circuit with both laps and their difference.  Then ``--updates``
-random circles (radius 8-40 m, mu 0.3-1.2, near the centre line) arrive one after
-the other and the SQP replans each with ``window="auto"``: one row per update.
+varying along the lap; 1-2.5 km), prepared at ds = 3 m.  devbot, double track
+(or ``--vehicle``, ``--model``), mu = 1: the SQP (no IPOPT fallback) and IPOPT each
+solve it cold from the default guess, one row per circuit with both laps and their
+difference.  Then ``--updates`` random circles (radius 8-40 m, mu 0.3-1.2, near the
+centre line) arrive one after the other and the SQP replans each with
+``window="auto"``: one row per update.
 With ``--check``, IPOPT then solves the map after the last update cold, from the
 default guess, and a third table compares its lap with the replans' (the issue's
 "within 0.01 s of a cold IPOPT check").  Writes the tables to ``--out`` (default
@@ -24,6 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from seqlap import CirclePatch, Planner, Track
+from seqlap.errors import InputError
+from seqlap.model import MODELS
 
 OUT = Path(__file__).resolve().parent / "results" / "synthetic_circuits.md"
 #: Points of the drawn centre line (every fourth is handed to Track.from_points).
@@ -83,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--check", action="store_true", help="cold IPOPT on each circuit's last map"
     )
+    parser.add_argument("--vehicle", default="devbot", help="preset name or TOML file")
+    parser.add_argument("--model", default="double_track", choices=sorted(MODELS))
     parser.add_argument("--out", default=str(OUT))
     args = parser.parse_args(argv)
     try:
@@ -107,9 +113,14 @@ def main(argv: list[str] | None = None) -> int:
     ]
     for seed in seeds:
         track = Track.from_points(*circuit(seed), ds_m=3.0, name=f"synthetic{seed}")
-        planner = Planner(track, "devbot", 1.0, solver="sqp", fallback=False)
+        car = {"vehicle": args.vehicle, "model": args.model}
+        try:
+            planner = Planner(track, friction=1.0, solver="sqp", fallback=False, **car)
+        except InputError as exc:
+            print(f"synthetic_circuits: {exc}", file=sys.stderr)
+            return 2
         sqp = planner.solve()
-        ipopt = Planner(track, "devbot", 1.0, solver="ipopt").solve()
+        ipopt = Planner(track, friction=1.0, solver="ipopt", **car).solve()
         gap = sqp.lap_time_s - ipopt.lap_time_s
         cold.append(
             f"| {seed} | {track.length_m:.0f} | {track.n_points} | {sqp.status} | {sqp.iterations} "
@@ -135,13 +146,17 @@ def main(argv: list[str] | None = None) -> int:
             )
             print(replans[-1], flush=True)
         if args.check and args.updates > 0:
-            check = Planner(track, "devbot", planner.friction, solver="ipopt").solve()
+            check = Planner(track, friction=planner.friction, solver="ipopt", **car).solve()
             checks.append(
                 f"| {seed} | {sol.lap_time_s:.4f} | {check.status} | {check.iterations} "
                 f"| {check.lap_time_s:.4f} | {sol.lap_time_s - check.lap_time_s:+.4f} |"
             )
             print(checks[-1], flush=True)
     flags = " --check" if args.check else ""
+    if args.vehicle != "devbot":
+        flags += f" --vehicle {args.vehicle}"
+    if args.model != "double_track":
+        flags += f" --model {args.model}"
     text = (
         f"`python benchmarks/synthetic_circuits.py --seeds {args.seeds} --updates "
         f"{args.updates}{flags}`\n\nCold solves:\n\n" + "\n".join(cold) + "\n\nReplans (the SQP, "
