@@ -310,7 +310,7 @@ def test_a_violation_that_crawls_with_rows_left_elastic_is_reported():
     assert run([tol / 2] * n, [1] * n) == []
 
 
-def test_near_feasibility_the_augmentation_tries_a_larger_shift(setup) -> None:
+def test_near_feasibility_the_augmentation_tries_larger_shifts_in_turn(setup) -> None:
     from seqlap.sqp.linearise import NEAR_STEPS
 
     nlp = setup[0]
@@ -320,20 +320,24 @@ def test_near_feasibility_the_augmentation_tries_a_larger_shift(setup) -> None:
     lb = nlp.lbw.reshape(n, nb)[:, lin.a_v]
     ub = nlp.ubw.reshape(n, nb)[:, lin.a_v]
     y = np.where(np.isfinite(lb) & np.isfinite(ub), 0.5 * (lb + ub), 0.0)  # no bound held
-    # curvature -0.05 in every reduced variable, no row or bound active: no rho helps,
-    # a shift of 1e-4 or 1e-2 leaves it indefinite, NEAR_STEPS' shift of 0.1 does not
-    H = np.repeat(-0.05 * np.eye(na)[None], n, axis=0)
-    args = (H, np.zeros((n, na)), np.zeros((n, n_o, na)), np.zeros((n, n_o)))
-    rest = (np.zeros((n, n_o)), y, lb, ub, np.zeros((n, na)))
-    lin._aug_first = 0
-    _, C, _, rho, n_neg, _ = lin._augmented(*args, *rest)
-    assert C is None and rho == 0.0 and n_neg == -1  # clipped
-    lin._aug_first = 0
-    Hd, C, _, rho, n_neg, _ = lin._augmented(*args, *rest, near=True)
-    factor, shift = NEAR_STEPS[0]
-    assert C is not None and n_neg == 0 and rho == factor * lin.rho
-    # the shift on every diagonal (rho adds its J'J on the continuity rows' columns)
-    assert np.isclose(Hd[:, range(na), range(na)].min(), -0.05 + shift)
+    # curvature -c in every reduced variable, no row or bound active: no rho helps, a
+    # shift of 1e-4 or 1e-2 leaves it indefinite; near feasibility the smallest of
+    # NEAR_STEPS' shifts that exceeds c is used (a larger one slows the convergence)
+    shifts = [shift for _, shift in NEAR_STEPS]
+    assert shifts == sorted(shifts) and len(shifts) > 1
+    for c, step in ((0.02, NEAR_STEPS[0]), (0.05, NEAR_STEPS[1])):
+        H = np.repeat(-c * np.eye(na)[None], n, axis=0)
+        args = (H, np.zeros((n, na)), np.zeros((n, n_o, na)), np.zeros((n, n_o)))
+        rest = (np.zeros((n, n_o)), y, lb, ub, np.zeros((n, na)))
+        lin._aug_first = 0
+        _, C, _, rho, n_neg, _ = lin._augmented(*args, *rest)
+        assert C is None and rho == 0.0 and n_neg == -1  # clipped
+        lin._aug_first = 0
+        Hd, C, _, rho, n_neg, _ = lin._augmented(*args, *rest, near=True)
+        factor, shift = step
+        assert C is not None and n_neg == 0 and rho == factor * lin.rho
+        # the shift on every diagonal (rho adds its J'J on the continuity rows' columns)
+        assert np.isclose(Hd[:, range(na), range(na)].min(), -c + shift)
 
 
 def test_a_bound_the_qp_leaves_is_not_held_by_the_augmentation(setup) -> None:

@@ -113,8 +113,16 @@ AUGMENT_STEPS = (
 #: feasibility) the shift of 0.1 cost the cold solves: generated circuits 0-7 180
 #: iterations against 152, their replans 203 against 196, Sakhir 42 against 14,
 #: Austin 36 against 16; near feasibility only, those are as before (stop 28,
-#: ``docs/HISTORY.md``).
-NEAR_STEPS = ((100.0, 1e-1),)
+#: ``docs/HISTORY.md``).  The shift acts as a proximal term, so the smallest one
+#: that works is tried first: with torque vectoring on generated circuit 55
+#: (``benchmarks/synthetic_circuits.py``) every near-feasible iterate of a window
+#: needed a shift between 0.02 and 0.03, and 0.1 made its last 27 steps shrink by
+#: 0.8 each (57 iterations; with 0.03 first 39).  Stop 38, 0.03 before 0.1: torque
+#: vectoring on circuits 52-55 cold 147 iterations against 217, their replans 166
+#: against 194; the ``tum_racecar`` rain onset 26 against 32; devbot the same but
+#: the 23 shared tracks cold 519 against 511 (``handling_track`` 67 against 60);
+#: the same laps.
+NEAR_STEPS = ((100.0, 3e-2), (100.0, 1e-1))
 NEAR_VIOLATION = 1e-3
 
 
