@@ -111,9 +111,9 @@ def main(argv: list[str] | None = None) -> int:
         "| seed | replans' lap (s) | cold IPOPT | IPOPT it | IPOPT lap (s) | replans - IPOPT (s) |",
         "| --- " * 6 + "|",
     ]
+    car = {"vehicle": args.vehicle, "model": args.model}
     for seed in seeds:
         track = Track.from_points(*circuit(seed), ds_m=3.0, name=f"synthetic{seed}")
-        car = {"vehicle": args.vehicle, "model": args.model}
         try:
             planner = Planner(track, friction=1.0, solver="sqp", fallback=False, **car)
         except InputError as exc:
@@ -153,10 +153,9 @@ def main(argv: list[str] | None = None) -> int:
             )
             print(checks[-1], flush=True)
     flags = " --check" if args.check else ""
-    if args.vehicle != "devbot":
-        flags += f" --vehicle {args.vehicle}"
-    if args.model != "double_track":
-        flags += f" --model {args.model}"
+    for option, value in car.items():
+        if value != parser.get_default(option):
+            flags += f" --{option} {value}"
     text = (
         f"`python benchmarks/synthetic_circuits.py --seeds {args.seeds} --updates "
         f"{args.updates}{flags}`\n\nCold solves:\n\n" + "\n".join(cold) + "\n\nReplans (the SQP, "
